@@ -1,0 +1,43 @@
+"""jlwpr: Locally Weighted Projection Regression (LWPR) in pure JAX.
+
+A faithful, functional re-implementation of the reference LWPR library (Klanke, Vijayakumar,
+Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005) with fixed
+capacity, static active sets and vmappable hyperparameters. See ``docs/lwpr_notes.md``.
+"""
+
+from jlwpr._src.io import FORMAT_VERSION, load, save
+from jlwpr._src.metric import (
+    LWPRRateState,
+    dist_derivatives,
+    reference_metric_optimizer,
+    scale_by_lwpr_rate,
+    scale_by_transient,
+)
+from jlwpr._src.params import LWPRConfig, LWPRParams, make_config, make_params
+from jlwpr._src.predict import predict, predict_jacobian
+from jlwpr._src.state import LWPRState, RFState, init, num_rfs
+from jlwpr._src.update import add_rf, fit, update
+
+__all__ = [
+    "FORMAT_VERSION",
+    "LWPRConfig",
+    "LWPRParams",
+    "LWPRRateState",
+    "LWPRState",
+    "RFState",
+    "add_rf",
+    "dist_derivatives",
+    "fit",
+    "init",
+    "load",
+    "make_config",
+    "make_params",
+    "num_rfs",
+    "predict",
+    "predict_jacobian",
+    "reference_metric_optimizer",
+    "save",
+    "scale_by_lwpr_rate",
+    "scale_by_transient",
+    "update",
+]

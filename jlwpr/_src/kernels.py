@@ -1,0 +1,65 @@
+"""Activations of receptive fields: Gaussian and BiSquare kernels (spec §3.1)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def distance(D: jax.Array, dx: jax.Array, diag_only: bool) -> jax.Array:
+    """Squared Mahalanobis distance q = dxᵀ D dx of one RF.
+
+    O(N) for a diagonal metric (the reference pays O(N²) even then, spec §5.13).
+
+    Args:
+      D: (N,) diagonal or (N, N) metric.
+      dx: (N,) offset x̂ − c.
+      diag_only: whether D is stored as its diagonal.
+
+    Returns:
+      q, a scalar.
+    """
+    if diag_only:
+        return jnp.sum(D * dx * dx)
+    return dx @ (D @ dx)
+
+
+def kernel(q: jax.Array, kind: str) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Activation w(q) and its derivatives w' = ∂w/∂q, w'' = ∂²w/∂q² (spec §3.1).
+
+    Gaussian: w = exp(−q/2), w' = −w/2, w'' = w/4.
+    BiSquare: a = 1 − q/4; w = a², w' = −a/2, w'' = 1/8 if a ≥ 0, else all 0.
+
+    Args:
+      q: distances, any shape.
+      kind: ``"gaussian"`` or ``"bisquare"``.
+
+    Returns:
+      (w, w', w''), each of q's shape.
+    """
+    if kind == "gaussian":
+        w = jnp.exp(-0.5 * q)
+        return w, -0.5 * w, 0.25 * w
+    a = 1.0 - 0.25 * q
+    inside = a >= 0
+    zero = jnp.zeros_like(q)
+    w = jnp.where(inside, a * a, zero)
+    return w, jnp.where(inside, -0.5 * a, zero), jnp.where(inside, 0.125 + zero, zero)
+
+
+def activations(
+    c: jax.Array, D: jax.Array, active: jax.Array, x: jax.Array, diag_only: bool, kind: str
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Activations of all K RF slots of one output at x̂ (inactive slots get w = 0).
+
+    Args:
+      c: (K, N) centres; D: (K, N) or (K, N, N) metrics; active: (K,) mask; x: (N,) input x̂.
+
+    Returns:
+      (w, w', w'', dx) with shapes (K,), (K,), (K,), (K, N).
+    """
+    dx = x[None, :] - c
+    q = jax.vmap(lambda d, v: distance(d, v, diag_only))(D, dx)
+    w, dw, ddw = kernel(q, kind)
+    zero = jnp.zeros_like(w)
+    return jnp.where(active, w, zero), jnp.where(active, dw, zero), jnp.where(active, ddw, zero), dx

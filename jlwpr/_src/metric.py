@@ -1,0 +1,194 @@
+"""Distance-metric learning: derivatives of the LWPR cost and the optax update rule (spec §3.2c).
+
+The metric step is a gradient step on the Cholesky factor M with per-element learning rates. It is
+expressed as an optax chain::
+
+    reference_metric_optimizer = chain(scale_by_transient(), scale_by_lwpr_rate(...))
+
+``scale_by_transient`` multiplies the gradient by the transient multiplier T, and
+``scale_by_lwpr_rate`` applies the per-element rates α (fixed, or adapted by IDBD, Sutton 1992)
+and the reference's one-sided ΔM safety rule. Both read the extra arguments ``transient=T`` and
+``curvature=∂²J/∂M²``, so any optax transformation (wrapped by ``optax.with_extra_args_support``)
+can replace the chain.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+class LWPRRateState(NamedTuple):
+    """Per-element learning-rate state of one RF's metric (metric-shaped leaves)."""
+
+    alpha: jax.Array  #: learning rates α (= exp(b) under IDBD, halved by the safety rule).
+    b: jax.Array  #: IDBD log-rates.
+    h: jax.Array  #: IDBD memory terms h_M.
+
+
+def scale_by_transient() -> optax.GradientTransformationExtraArgs:
+    """Multiply the gradient by the transient multiplier T = min(1, (sum_e2/E)⁴) (spec §3.2c).
+
+    Reads the extra argument ``transient`` (a scalar).
+
+    Returns:
+      A stateless optax transformation.
+    """
+
+    def init_fn(params: jax.Array) -> optax.EmptyState:
+        del params
+        return optax.EmptyState()
+
+    def update_fn(updates, state, params=None, *, transient=1.0, **extra):
+        del params, extra
+        return jax.tree_util.tree_map(lambda g: transient * g, updates), state
+
+    return optax.GradientTransformationExtraArgs(init_fn, update_fn)
+
+
+def scale_by_lwpr_rate(
+    init_alpha: jax.Array, *, meta: bool = False, meta_rate: jax.Array | float = 250.0
+) -> optax.GradientTransformationExtraArgs:
+    """Per-element rates, optional IDBD, and the ΔM safety rule of the reference (spec §3.2c).
+
+    With g the (already T-scaled) gradient, T the transient multiplier and C = ∂²J/∂M²:
+
+    IDBD (only if ``meta``)::
+
+        b := clip(b − clip(meta_rate · g · h, −0.1, 0.1), −10, 10);  α := exp(b)
+        h := h · max(0, 1 − α T C) − α g
+
+    Step::
+
+        ΔM = α g;  if ΔM > 0.1 · max|M| (signed test): α := α/2 and the element is not updated,
+        else the update is −ΔM.
+
+    Args:
+      init_alpha: initial rates, broadcastable to M.
+      meta: enable IDBD.
+      meta_rate: IDBD rate (may be a traced array).
+
+    Returns:
+      An optax transformation whose state is :class:`LWPRRateState` and whose updates are −ΔM.
+
+    References:
+      Sutton, "Adapting bias by gradient descent: an incremental version of delta-bar-delta",
+      AAAI 1992. Vijayakumar, D'Souza, Schaal, Neural Computation 17 (2005).
+    """
+
+    def init_fn(params: jax.Array) -> LWPRRateState:
+        alpha = jnp.broadcast_to(jnp.asarray(init_alpha, params.dtype), params.shape)
+        return LWPRRateState(alpha=alpha, b=jnp.log(alpha + 1e-10), h=jnp.zeros_like(params))
+
+    def update_fn(updates, state, params=None, *, transient=1.0, curvature=None, **extra):
+        del extra
+        g = updates
+        alpha, b, h = state
+        if meta:
+            aux = jnp.clip(meta_rate * g * h, -0.1, 0.1)
+            b = jnp.clip(b - aux, -10.0, 10.0)
+            alpha = jnp.exp(b)
+            curv = jnp.zeros_like(g) if curvature is None else curvature
+            h = h * jnp.maximum(0.0, 1.0 - alpha * transient * curv) - alpha * g
+        delta = alpha * g
+        max_m = jnp.max(jnp.abs(params))
+        reject = delta > 0.1 * max_m
+        alpha = jnp.where(reject, 0.5 * alpha, alpha)
+        out = jnp.where(reject, jnp.zeros_like(delta), -delta)
+        return out, LWPRRateState(alpha=alpha, b=b, h=h)
+
+    return optax.GradientTransformationExtraArgs(init_fn, update_fn)
+
+
+def reference_metric_optimizer(
+    init_alpha: jax.Array, *, meta: bool = False, meta_rate: jax.Array | float = 250.0
+) -> optax.GradientTransformationExtraArgs:
+    """The reference's metric rule as an optax chain: transient scaling, then rates + safety.
+
+    Args:
+      init_alpha: initial per-element rates (``init_alpha`` of spec §2).
+      meta: IDBD meta-learning of the rates.
+      meta_rate: IDBD rate.
+
+    Returns:
+      ``optax.chain(scale_by_transient(), scale_by_lwpr_rate(init_alpha, meta, meta_rate))``.
+    """
+    return optax.chain(
+        scale_by_transient(), scale_by_lwpr_rate(init_alpha, meta=meta, meta_rate=meta_rate)
+    )
+
+
+def metric_optimizer_for(cfg: Any, params: Any) -> optax.GradientTransformationExtraArgs:
+    """The metric optimizer of a model: the reference chain or the user's ``metric_optimizer``."""
+    if cfg.metric_optimizer is None:
+        return reference_metric_optimizer(params.init_alpha, meta=cfg.meta, meta_rate=params.meta_rate)
+    return optax.with_extra_args_support(cfg.metric_optimizer(params))
+
+
+def is_reference_state(opt_state: Any) -> bool:
+    """Whether a metric optimizer state is the reference chain's (EmptyState, LWPRRateState)."""
+    return (
+        isinstance(opt_state, tuple)
+        and len(opt_state) == 2
+        and isinstance(opt_state[1], LWPRRateState)
+    )
+
+
+def dist_derivatives(
+    M: jax.Array,
+    D: jax.Array,
+    dx: jax.Array,
+    dwdq: jax.Array,
+    ddwdqdq: jax.Array,
+    penalty: jax.Array,
+    diag_only: bool,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Derivatives of w and of the penalty J2 = γ' Σ D_ij² with respect to M (spec §3.2c).
+
+    Full (upper-triangular, n ≤ m)::
+
+        ∂q/∂M_nm = 2 dx_m (M dx)_n,      ∂w/∂M = w' ∂q/∂M,     ∂J2/∂M = 4γ' (M D)
+        ∂²w/∂M_nm² = w'' (∂q/∂M_nm)² + 2 w' dx_m²
+        ∂²J2/∂M_nm² = 4γ' (D_mm + Σ_i M_ni² + M_nm²)
+
+    Diagonal: ∂q/∂M_nn = 2 M_nn dx_n², ∂J2/∂M_nn = 4γ' M_nn D_nn, ∂²J2/∂M_nn² = 2γ'(2D_nn + 4M_nn²).
+
+    Args:
+      M, D: metric-shaped; dx: (N,) x̂ − c; dwdq, ddwdqdq: scalars; penalty: γ' = γ/N.
+
+    Returns:
+      (∂w/∂M, ∂J2/∂M, ∂²w/∂M², ∂²J2/∂M²), metric-shaped (zero below the diagonal).
+    """
+    p2 = 2.0 * penalty
+    if diag_only:
+        aux = 2.0 * M
+        dqdM = dx * dx * aux
+        dwdM = dqdM * dwdq
+        ddwdMdM = ddwdqdq * dqdM * dqdM + 2.0 * dwdq * dx * dx
+        dJ2dM = p2 * D * aux
+        ddJ2dMdM = p2 * (2.0 * D + aux * aux)
+        return dwdM, dJ2dM, ddwdMdM, ddJ2dMdM
+    n = M.shape[-1]
+    triu = jnp.triu(jnp.ones((n, n), dtype=bool))
+    Mdx = M @ dx
+    dqdM = 2.0 * Mdx[:, None] * dx[None, :]
+    dwdM = dqdM * dwdq
+    ddwdMdM = ddwdqdq * dqdM * dqdM + 2.0 * dwdq * (dx * dx)[None, :]
+    dJ2dM = 2.0 * p2 * (M @ D)
+    rowsq = jnp.sum(M * M, axis=1)
+    ddJ2dMdM = 2.0 * p2 * (jnp.diag(D)[None, :] + rowsq[:, None] + M * M)
+    z = jnp.zeros_like(M)
+    return (
+        jnp.where(triu, dwdM, z),
+        jnp.where(triu, dJ2dM, z),
+        jnp.where(triu, ddwdMdM, z),
+        jnp.where(triu, ddJ2dMdM, z),
+    )
+
+
+def metric_to_D(M: jax.Array, diag_only: bool) -> jax.Array:
+    """D = MᵀM (diagonal: D_nn = M_nn²)."""
+    return M * M if diag_only else M.T @ M

@@ -1,0 +1,324 @@
+"""Hyperparameters (array leaves) and static configuration of an LWPR model (spec §2, §8)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+KERNELS = ("gaussian", "bisquare")
+PRUNE_RULES = ("narrower", "wider")
+
+
+@dataclasses.dataclass(frozen=True)
+class LWPRConfig:
+    """Static shapes and switches of an LWPR model (hashable; a static pytree node).
+
+    Changing any field recompiles; numeric hyperparameters live in :class:`LWPRParams`.
+
+    Attributes:
+      n_in: input dimension N.
+      n_out: number of outputs (one independent RF set per output, spec §1).
+      capacity: K_max, the number of RF slots per output.
+      max_reg: R_max, the number of PLS directions stored per RF (the reference allows N).
+      diag_only: diagonal distance metric (D, M, alpha stored as (N,) vectors, O(N) kernels).
+      meta: IDBD meta-learning of the metric learning rates (spec §3.2c).
+      update_D: adapt the distance metric at all.
+      kernel: ``"gaussian"`` or ``"bisquare"`` (spec §3.1).
+      active_size: size of the static active set (top-k of the activations) that an update
+        or a prediction visits; RFs beyond the ``active_size`` most active ones are ignored.
+      prune: ``"narrower"`` (doc/Matlab rule, default) or ``"wider"`` (the C library's rule).
+      metric_optimizer: ``None`` for the reference rule, or a callable
+        ``params -> optax.GradientTransformation`` that replaces it (spec §3.2c).
+    """
+
+    n_in: int
+    n_out: int = 1
+    capacity: int = 256
+    max_reg: int = 0
+    diag_only: bool = True
+    meta: bool = False
+    update_D: bool = True
+    kernel: str = "gaussian"
+    active_size: int = 64
+    prune: str = "narrower"
+    metric_optimizer: Callable[..., Any] | None = None
+
+    @property
+    def top_k(self) -> int:
+        """The static active-set size actually used: min(active_size, capacity)."""
+        return min(self.active_size, self.capacity)
+
+    @property
+    def metric_shape(self) -> tuple[int, ...]:
+        """Shape of one RF's M, D, alpha: (N,) if diag_only else (N, N)."""
+        return (self.n_in,) if self.diag_only else (self.n_in, self.n_in)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable fields (without ``metric_optimizer``)."""
+        d = dataclasses.asdict(self)
+        d.pop("metric_optimizer")
+        return d
+
+
+jax.tree_util.register_static(LWPRConfig)
+
+
+class LWPRParams(NamedTuple):
+    """Numeric hyperparameters of spec §2, all array leaves (vmappable).
+
+    Shapes: metric-shaped means (N,) for a diagonal metric, (N, N) for a full one.
+    """
+
+    init_D: jax.Array  #: D of new RFs, metric-shaped.
+    init_M: jax.Array  #: Cholesky factor of init_D (D = MᵀM, M upper-triangular), metric-shaped.
+    init_alpha: jax.Array  #: initial per-element learning rates of M, metric-shaped.
+    penalty: jax.Array  #: smoothness penalty γ (used as γ/N), scalar.
+    w_gen: jax.Array  #: create an RF if the max activation ≤ w_gen, scalar.
+    w_prune: jax.Array  #: prune if the 2nd-largest activation > w_prune, scalar.
+    meta_rate: jax.Array  #: IDBD rate, scalar.
+    init_lambda: jax.Array  #: forgetting factor of new RFs / directions, scalar.
+    final_lambda: jax.Array  #: asymptotic forgetting factor, scalar.
+    tau_lambda: jax.Array  #: annealing rate of λ, scalar.
+    init_S2: jax.Array  #: initial SSs2, scalar.
+    add_threshold: jax.Array  #: ratio test for adding a PLS direction, scalar.
+    norm_in: jax.Array  #: input scaling, (N,).
+    norm_out: jax.Array  #: output scaling, (n_out,).
+
+
+DEFAULTS: dict[str, Any] = dict(
+    init_D=25.0,
+    init_alpha=50.0,
+    penalty=1e-6,
+    w_gen=0.1,
+    w_prune=1.0,
+    meta_rate=250.0,
+    init_lambda=0.999,
+    final_lambda=0.99999,
+    tau_lambda=0.9999,
+    init_S2=1e-10,
+    add_threshold=0.5,
+    norm_in=1.0,
+    norm_out=1.0,
+)
+
+
+def _is_tracer(x: Any) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _scalar(name: str, v: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> float:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != ():
+        raise ValueError(f"{name} must be a scalar, got shape {a.shape}")
+    x = float(a)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {x}")
+    bad_lo = x <= lo if lo_open else x < lo
+    bad_hi = x >= hi if hi_open else x > hi
+    if bad_lo or bad_hi:
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        raise ValueError(f"{name} must lie in {lb}{lo}, {hi}{rb}, got {x}")
+    return x
+
+
+def _positive_vector(name: str, v: Any, n: int) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim == 0:
+        a = np.full((n,), float(a))
+    if a.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"{name} must be finite and > 0, got {a}")
+    return a
+
+
+def metric_from_init_D(init_D: Any, n_in: int, diag_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Validate ``init_D`` (scalar, (N,) or (N, N) SPD) and return (D, M) metric-shaped (float64).
+
+    Raises:
+      ValueError: if D is not finite, not positive / not symmetric positive definite, or (with
+        ``diag_only``) not diagonal.
+    """
+    a = np.asarray(init_D, dtype=np.float64)
+    if a.ndim == 0 or a.ndim == 1:
+        d = _positive_vector("init_D", a, n_in)
+        Dm = np.diag(d)
+    elif a.shape == (n_in, n_in):
+        if not np.all(np.isfinite(a)):
+            raise ValueError("init_D must be finite")
+        if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12 * np.abs(a).max()):
+            raise ValueError("init_D must be symmetric")
+        Dm = 0.5 * (a + a.T)
+        try:
+            L = np.linalg.cholesky(Dm)
+        except np.linalg.LinAlgError as err:
+            raise ValueError("init_D must be symmetric positive definite") from err
+        if np.any(np.diag(L) <= 0):
+            raise ValueError("init_D must be symmetric positive definite")
+        if diag_only and np.any(Dm - np.diag(np.diag(Dm)) != 0):
+            raise ValueError("diag_only=True needs a diagonal init_D (or pass diag_only=False)")
+    else:
+        raise ValueError(f"init_D must be a scalar, ({n_in},) or ({n_in}, {n_in}); got {a.shape}")
+    if diag_only:
+        d = np.diag(Dm)
+        return d, np.sqrt(d)
+    M = np.linalg.cholesky(Dm).T  # upper-triangular, D = MᵀM
+    return Dm, np.triu(M)
+
+
+def alpha_from_init_alpha(init_alpha: Any, n_in: int, diag_only: bool) -> np.ndarray:
+    """Validate ``init_alpha`` (scalar, (N,) for diagonal, or (N, N)) and return it metric-shaped."""
+    a = np.asarray(init_alpha, dtype=np.float64)
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"init_alpha must be finite and > 0, got {a}")
+    if a.ndim == 0:
+        return np.full((n_in,) if diag_only else (n_in, n_in), float(a))
+    if a.shape == (n_in, n_in):
+        return np.diag(a).copy() if diag_only else a
+    if a.shape == (n_in,) and diag_only:
+        return a
+    raise ValueError(f"init_alpha has shape {a.shape}; expected a scalar, (N, N) or (N,) (diag)")
+
+
+def make_params(
+    n_in: int, n_out: int = 1, *, diag_only: bool = True, dtype: Any = None, **hyper: Any
+) -> LWPRParams:
+    """Validate the hyperparameters of spec §2 and return them as an :class:`LWPRParams`.
+
+    Args:
+      n_in: input dimension N.
+      n_out: number of outputs.
+      diag_only: whether the metric is diagonal (decides the metric shapes).
+      dtype: float dtype of the leaves (default: JAX's default float).
+      **hyper: any of ``init_D`` (scalar, (N,) or SPD (N, N)), ``init_alpha``, ``penalty``,
+        ``w_gen``, ``w_prune``, ``meta_rate``, ``init_lambda``, ``final_lambda``, ``tau_lambda``,
+        ``init_S2``, ``add_threshold``, ``norm_in`` (scalar or (N,)), ``norm_out`` (scalar or
+        (n_out,)). Defaults are the reference's (``lwpr_init_model``).
+
+    Returns:
+      The validated parameters.
+
+    Raises:
+      ValueError: on an unknown name, a wrong shape, a non-finite value or a value out of range.
+    """
+    unknown = set(hyper) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown LWPR hyperparameter(s): {sorted(unknown)}")
+    h = {**DEFAULTS, **hyper}
+    dt = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"dtype must be a float dtype, got {dt}")
+    D, M = metric_from_init_D(h["init_D"], n_in, diag_only)
+    alpha = alpha_from_init_alpha(h["init_alpha"], n_in, diag_only)
+    vals = dict(
+        penalty=_scalar("penalty", h["penalty"], 0.0, math.inf, False, True),
+        w_gen=_scalar("w_gen", h["w_gen"], 0.0, 1.0, True, True),
+        w_prune=_scalar("w_prune", h["w_prune"], 0.0, 1.0, True, False),
+        meta_rate=_scalar("meta_rate", h["meta_rate"], 0.0, math.inf, True, True),
+        init_lambda=_scalar("init_lambda", h["init_lambda"], 0.0, 1.0, True, False),
+        final_lambda=_scalar("final_lambda", h["final_lambda"], 0.0, 1.0, True, False),
+        tau_lambda=_scalar("tau_lambda", h["tau_lambda"], 0.0, 1.0, False, False),
+        init_S2=_scalar("init_S2", h["init_S2"], 0.0, math.inf, True, True),
+        add_threshold=_scalar("add_threshold", h["add_threshold"], 0.0, math.inf, True, True),
+    )
+    norm_in = _positive_vector("norm_in", h["norm_in"], n_in)
+    norm_out = _positive_vector("norm_out", h["norm_out"], n_out)
+
+    def arr(v: Any) -> jax.Array:
+        return jnp.asarray(v, dtype=dt)
+
+    return LWPRParams(
+        init_D=arr(D),
+        init_M=arr(M),
+        init_alpha=arr(alpha),
+        norm_in=arr(norm_in),
+        norm_out=arr(norm_out),
+        **{k: arr(v) for k, v in vals.items()},
+    )
+
+
+def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
+    """Check shapes (always) and values (when concrete) of user-supplied params.
+
+    Raises:
+      ValueError: on a wrong shape or, for concrete leaves, an invalid value.
+    """
+    if not isinstance(params, LWPRParams):
+        raise ValueError(f"params must be an LWPRParams, got {type(params).__name__}")
+    ms = cfg.metric_shape
+    want = dict(init_D=ms, init_M=ms, init_alpha=ms, norm_in=(cfg.n_in,), norm_out=(cfg.n_out,))
+    for name, leaf in params._asdict().items():
+        shape = tuple(jnp.shape(leaf))
+        tail = want.get(name, ())
+        if len(tail) and shape[len(shape) - len(tail):] != tail:
+            raise ValueError(f"params.{name} has shape {shape}; expected (..., {tail})")
+    leaves = jax.tree_util.tree_leaves(params)
+    if any(_is_tracer(x) for x in leaves):
+        return  # traced (e.g. under vmap): values were validated by make_params
+    if any(np.ndim(x) > len(want.get(k, ())) for k, x in params._asdict().items()):
+        return  # a batch of params (for vmap): validate each by make_params beforehand
+    p = {k: np.asarray(v, dtype=np.float64) for k, v in params._asdict().items()}
+    p.pop("init_M")
+    make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, **p)
+
+
+def make_config(
+    n_in: int,
+    n_out: int = 1,
+    *,
+    capacity: int = 256,
+    max_reg: int | None = None,
+    diag_only: bool = True,
+    meta: bool = False,
+    update_D: bool = True,
+    kernel: str = "gaussian",
+    active_size: int = 64,
+    prune: str = "narrower",
+    metric_optimizer: Callable[..., Any] | None = None,
+) -> LWPRConfig:
+    """Validate the static switches and shapes and return an :class:`LWPRConfig`.
+
+    Raises:
+      ValueError: on a non-positive size, ``capacity < 2``, ``max_reg`` outside [1, n_in], an
+        unknown kernel or pruning rule.
+    """
+
+    def _int(name: str, v: Any, lo: int) -> int:
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        return int(v)
+
+    n_in = _int("n_in", n_in, 1)
+    n_out = _int("n_out", n_out, 1)
+    capacity = _int("capacity", capacity, 2)
+    max_reg = n_in if max_reg is None else _int("max_reg", max_reg, 1)
+    if max_reg > n_in:
+        raise ValueError(f"max_reg must be <= n_in = {n_in}, got {max_reg}")
+    active_size = _int("active_size", active_size, 2)
+    k = str(kernel).lower()
+    if k not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if prune not in PRUNE_RULES:
+        raise ValueError(f"prune must be one of {PRUNE_RULES}, got {prune!r}")
+    if metric_optimizer is not None and not callable(metric_optimizer):
+        raise ValueError("metric_optimizer must be None or a callable params -> optax transform")
+    return LWPRConfig(
+        n_in=n_in,
+        n_out=n_out,
+        capacity=capacity,
+        max_reg=max_reg,
+        diag_only=bool(diag_only),
+        meta=bool(meta),
+        update_D=bool(update_D),
+        kernel=k,
+        active_size=active_size,
+        prune=prune,
+        metric_optimizer=metric_optimizer,
+    )

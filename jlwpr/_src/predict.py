@@ -1,0 +1,132 @@
+"""Prediction with the cutoff, confidence bounds and the Jacobian (spec §4)."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from . import kernels
+from .params import LWPRConfig
+from .regression import project, used_directions
+from .state import LWPRState, RFState
+
+
+def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One RF's prediction ŷ_k = β0 + Σ_{j≤R'} β_j s_j at x̂ and its variance σ_k² (spec §4).
+
+    σ_k² = sum_e_cv2_{R'} / (sum_w_{R'} − SSp) · (1 + w Σ_{j≤R'} s_j² / SSs2_j).
+    """
+    r_used, use = used_directions(rf, cfg.n_in)
+    xt = x - rf.mean_x
+    s, _ = project(rf.U, rf.P, xt, use)
+    yk = rf.beta0 + jnp.sum(jnp.where(use, rf.beta * s, 0.0))
+    i = jnp.maximum(r_used - 1, 0)
+    SSs2 = jnp.where(use, rf.SSs2, 1.0)
+    s2 = jnp.sum(jnp.where(use, s * s / SSs2, 0.0))
+    sigma2 = rf.sum_e_cv2[i] / (rf.sum_w[i] - rf.SSp) * (1.0 + w * s2)
+    return yk, sigma2
+
+
+def predict_output(
+    cfg: LWPRConfig, rfs: RFState, x: jax.Array, cutoff: jax.Array, dense: bool
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One output's normalised prediction, confidence and w_max at normalised x̂ (spec §4).
+
+    RFs with w > cutoff that are trustworthy contribute ŷ = Σ w_k ŷ_k / Σ w_k (0 if none);
+    conf = sqrt(|Σ w σ² + Σ w ŷ_k² − (Σ w ŷ_k)²/Σ w|) / Σ w (1e20 if none).
+    Unless ``dense``, only the ``cfg.top_k`` most active RFs are visited.
+    """
+    w, _, _, _ = kernels.activations(rfs.c, rfs.D, rfs.active, x, cfg.diag_only, cfg.kernel)
+    if dense:
+        wk, sub = w, rfs
+    else:
+        wk, idx = jax.lax.top_k(w, cfg.top_k)
+        sub = jax.tree_util.tree_map(lambda a: a[idx], rfs)
+    yk, sig2 = jax.vmap(lambda rf, ww: rf_predict(cfg, rf, x, ww))(sub, wk)
+    contrib = (wk > cutoff) & sub.trustworthy
+    wc = jnp.where(contrib, wk, 0.0)
+    sw = jnp.sum(wc)
+    has = sw > 0
+    sw_safe = jnp.where(has, sw, 1.0)
+    yk = jnp.where(contrib, yk, 0.0)
+    swy = jnp.sum(wc * yk)
+    yp = jnp.where(has, swy / sw_safe, 0.0)
+    sig2 = jnp.where(contrib, sig2, 0.0)
+    var = jnp.abs(jnp.sum(wc * sig2) + jnp.sum(wc * yk * yk) - swy * swy / sw_safe)
+    conf = jnp.where(has, jnp.sqrt(var) / sw_safe, 1e20)
+    return yp, conf, jnp.max(w)
+
+
+def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool):
+    cfg, p = state.config, state.params
+    dt = p.w_gen.dtype
+    x = jnp.asarray(x, dt)
+    xn = x / p.norm_in
+    yp, conf, w_max = jax.vmap(lambda r: predict_output(cfg, r, xn, cutoff, dense))(state.rfs)
+    return yp * p.norm_out, conf * p.norm_out, w_max
+
+
+@functools.partial(jax.jit, static_argnames=("conf", "dense", "return_max_w"))
+def predict(
+    state: LWPRState,
+    x: jax.Array,
+    *,
+    cutoff: float | jax.Array = 0.001,
+    conf: bool = False,
+    dense: bool = False,
+    return_max_w: bool = False,
+) -> Any:
+    """Predict at x (``lwpr_predict``, spec §4); x of shape (n_in,) or batched (B, n_in).
+
+    Args:
+      state: the model.
+      x: (n_in,) or (B, n_in) raw inputs (a batch is vmapped).
+      cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
+      conf: also return the confidence bounds (spec §4).
+      dense: visit all K_max RFs instead of the ``active_size`` most active ones.
+      return_max_w: also return w_max per output.
+
+    Returns:
+      yp of shape (..., n_out); with ``conf`` a tuple (yp, conf); with ``return_max_w`` the
+      max activation (..., n_out) is appended. Far from the data yp = 0 and conf = 1e20
+      (times norm_out), as in the reference.
+    """
+    cfg = state.config
+    x = jnp.asarray(x)
+    if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
+        raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")
+    fn = functools.partial(_predict_one, state, cutoff=cutoff, dense=dense)
+    yp, cf, wm = jax.vmap(fn)(x) if x.ndim == 2 else fn(x)
+    out = (yp,)
+    if conf:
+        out += (cf,)
+    if return_max_w:
+        out += (wm,)
+    return out[0] if len(out) == 1 else out
+
+
+@functools.partial(jax.jit, static_argnames=("dense",))
+def predict_jacobian(
+    state: LWPRState, x: jax.Array, *, cutoff: float | jax.Array = 0.001, dense: bool = False
+) -> tuple[jax.Array, jax.Array]:
+    """Prediction and its Jacobian ∂y/∂x by forward-mode autodiff (``lwpr_predict_J``, spec §4).
+
+    Autodiff of the prediction gives exactly the spec's formula
+    ∂y/∂x = (Σ_k [w_k slope_k + ŷ_k ∂w_k/∂x] − ŷ Σ_k ∂w_k/∂x) / Σ w, ∂w/∂x = 2w'D(x̂ − c),
+    scaled by norm_out / norm_in (the set of contributing RFs held fixed).
+
+    Args:
+      state: the model; x: (n_in,) raw input; cutoff: as in :func:`predict`.
+
+    Returns:
+      (yp, J): (n_out,) prediction and (n_out, n_in) Jacobian.
+    """
+
+    def f(xx: jax.Array) -> jax.Array:
+        return _predict_one(state, xx, cutoff, dense)[0]
+
+    x = jnp.asarray(x, state.params.w_gen.dtype)
+    return f(x), jax.jacfwd(f)(x)
