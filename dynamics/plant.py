@@ -1,0 +1,239 @@
+"""Plants: the simulated robot as a pair of pure functions, ``init(q, qd) -> state`` and
+``step(state, tau) -> state``, in the style of optax's ``GradientTransformation``.
+
+Two plants share the interface (spec `experiment.md` section 2, `puma560.md` section 4):
+
+- `native_plant`: classical RK4 on `dynamics.forward_dynamics` (RNEA + armature + viscous and
+  asymmetric Coulomb friction).
+- `brax_plant`: brax's generalized pipeline (semi-implicit Euler) on the MJCF of `dynamics.mjcf`
+  with exact inertials; viscous friction is joint damping, armature is joint armature, and the
+  asymmetric Coulomb term is subtracted from the commanded torque by us.
+
+Both model the same continuous system,
+
+    M(q) qdd = tau - C(q, qd) qd - G(q) - G^2 B qd - |G| Tc(sign qd),
+
+with ``tau`` held constant over a step (zero-order hold) and ``M`` including the armature G^2 Jm.
+Every state is a pytree exposing ``.q`` and ``.qd`` of shape (n,); ``init`` and ``step`` are pure,
+jit-able, ``lax.scan``-able and ``vmap``-able over states. Nothing is jitted here: the caller jits.
+
+Integration error (measured, `docs/plant_notes.md`): RK4 is 4th order where the right-hand side is
+smooth; a step in which some qd_j changes sign integrates across the Coulomb jump and has a local
+error O(dt * |G|(Tc+ - Tc-) / M_jj * dt) instead of O(dt^5), so a trajectory with finitely many
+reversals has a global error O(dt) with a small constant; in sticking phases (|net torque| below the
+Coulomb level) both plants chatter about qd = 0 with amplitude ~ dt |G| Tc / M_jj (no stiction model,
+as in RTB). The brax plant is first order everywhere: error O(dt).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynamics.model import forward_dynamics
+from dynamics.robot import Robot, friction_coefficients
+
+PlantState = Any  # a pytree with fields .q (n,) and .qd (n,)
+
+
+class Plant(NamedTuple):
+    """A simulated robot as pure functions (cf. ``optax.GradientTransformation``)."""
+
+    init: Callable[[jax.Array, jax.Array], PlantState]  #: (q (n,), qd (n,)) -> state.
+    step: Callable[[PlantState, jax.Array], PlantState]  #: (state, tau (n,)) -> state after dt.
+    dt: float  #: integration step (s), a static Python float.
+
+
+class NativeState(NamedTuple):
+    """State of `native_plant`."""
+
+    q: jax.Array  #: (n,) joint positions (rad).
+    qd: jax.Array  #: (n,) joint velocities (rad/s).
+
+
+def _check_robot(robot: Robot, dt: float, torque_limit) -> tuple[float, jax.Array | None]:
+    if robot.a.ndim != 1:
+        raise ValueError(
+            f"robot has batched parameters (shape {robot.a.shape}); build one plant per robot."
+        )
+    try:
+        dt = float(dt)
+    except Exception as err:
+        raise ValueError("dt must be a concrete Python number (it is static).") from err
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number, got {dt}.")
+    if torque_limit is not None:
+        torque_limit = jnp.asarray(torque_limit, dtype=robot.a.dtype)
+        if torque_limit.shape not in ((), (robot.n,)):
+            raise ValueError(
+                f"torque_limit must be a scalar or have shape ({robot.n},), got {torque_limit.shape}."
+            )
+    return dt, torque_limit
+
+
+def _check(name: str, x, n: int, dtype) -> jax.Array:
+    x = jnp.asarray(x)
+    if x.shape != (n,):
+        hint = " (for a batch use jax.vmap)" if x.ndim > 1 else ""
+        raise ValueError(f"{name} must have shape ({n},), got {x.shape}{hint}.")
+    return x.astype(dtype)
+
+
+def _check_state(state: PlantState, n: int, dtype) -> None:
+    if not (hasattr(state, "q") and hasattr(state, "qd")):
+        raise ValueError(f"state must have fields .q and .qd, got {type(state).__name__}.")
+    for name in ("q", "qd"):
+        _check(f"state.{name}", getattr(state, name), n, dtype)
+
+
+def _saturate(tau: jax.Array, torque_limit: jax.Array | None) -> jax.Array:
+    return tau if torque_limit is None else jnp.clip(tau, -torque_limit, torque_limit)
+
+
+def coulomb(robot: Robot, qd: jax.Array) -> jax.Array:
+    """Joint-side Coulomb torque |G| Tc(sign qd): |G|Tc+ for qd > 0, |G|Tc- (< 0) for qd < 0, 0 at 0.
+
+    The Coulomb part of `dynamics.friction` (the torque needed to overcome it), (n,).
+    """
+    _, coulomb_pos, coulomb_neg = friction_coefficients(robot)
+    return jnp.where(qd > 0, coulomb_pos, jnp.where(qd < 0, coulomb_neg, 0.0))
+
+
+def native_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:
+    """The robot integrated by classical RK4 on `dynamics.forward_dynamics`.
+
+    With x = (q, qd), f(x) = (qd, FD(q, qd, tau)) and tau held over the step:
+
+        k1 = f(x), k2 = f(x + dt/2 k1), k3 = f(x + dt/2 k2), k4 = f(x + dt k3),
+        x' = x + dt/6 (k1 + 2 k2 + 2 k3 + k4).
+
+    Global error O(dt^4) on smooth stretches, O(dt) across Coulomb reversals (module docstring).
+
+    Args:
+      robot: an unbatched `Robot` (n joints); closed over (for a batch of robots, vmap a function
+        that builds the plant inside).
+      dt: step (s); the experiment uses 5e-4.
+      torque_limit: optional symmetric saturation |tau| <= limit, scalar or (n,); None (default) for
+        none, as RTB.
+
+    Returns:
+      A `Plant` whose states are `NativeState`.
+    """
+    dt, torque_limit = _check_robot(robot, dt, torque_limit)
+    n, dtype = robot.n, robot.a.dtype
+
+    def init(q, qd) -> NativeState:
+        return NativeState(q=_check("q", q, n, dtype), qd=_check("qd", qd, n, dtype))
+
+    def step(state: NativeState, tau) -> NativeState:
+        _check_state(state, n, dtype)
+        tau = _saturate(_check("tau", tau, n, dtype), torque_limit)
+        return _rk4_step(robot, dt, state, tau)
+
+    return Plant(init=init, step=step, dt=dt)
+
+
+def _rk4_step(robot: Robot, dt, state: NativeState, tau: jax.Array) -> NativeState:
+    """One RK4 step of `native_plant` (no checks; ``dt`` may be traced)."""
+
+    def f(q, qd):
+        return qd, forward_dynamics(robot, q, qd, tau)
+
+    q, qd = state.q, state.qd
+    k1q, k1v = f(q, qd)
+    k2q, k2v = f(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v)
+    k3q, k3v = f(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v)
+    k4q, k4v = f(q + dt * k3q, qd + dt * k3v)
+    return NativeState(
+        q=q + (dt / 6.0) * (k1q + 2.0 * k2q + 2.0 * k3q + k4q),
+        qd=qd + (dt / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+    )
+
+
+def brax_system(robot: Robot, dt: float = 5e-4):
+    """The brax ``System`` of the robot: ``brax.io.mjcf.load_model(dynamics.mjcf.mj_model(robot, dt))``.
+
+    Exact inertials (patched MjModel), joint damping G^2 B, armature G^2 Jm, motors with gear 1,
+    Euler integrator. brax's "not maintained" warning is silenced.
+    """
+    from brax.io import mjcf as brax_mjcf
+
+    from dynamics.mjcf import mj_model
+
+    model = mj_model(robot, dt)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+        return brax_mjcf.load_model(model)
+
+
+def brax_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:
+    """The robot simulated by brax's generalized pipeline (semi-implicit Euler).
+
+    One step, with tau held and the actuator input ``act = tau - |G| Tc(sign qd_k)``:
+
+        qdd_k   = M(q_k)^{-1} (act - C(q_k, qd_k) qd_k - G(q_k) - G^2 B qd_k)
+        qd_k+1  = qd_k + dt qdd_k,        q_k+1 = q_k + dt qd_k+1
+
+    (damping explicit: brax's default ``matrix_inv_iterations = 10`` keeps M^{-1} by Newton-Schulz
+    iteration, warm-started from the previous step, which converges to machine precision here).
+    ``state.qdd`` after a step is qdd_k, the forward dynamics at the state before the step. First
+    order: global error O(dt). Compiling a scan over this step takes ~10-20 s on CPU.
+
+    Args:
+      robot: an unbatched, concrete `Robot` (the MJCF is built from numbers at construction).
+      dt: step (s); the experiment uses 5e-4.
+      torque_limit: optional symmetric saturation, as in `native_plant`.
+
+    Returns:
+      A `Plant` whose states are ``brax.generalized.base.State`` (fields ``q, qd, qdd`` and brax's
+      kinematic caches).
+    """
+    dt, torque_limit = _check_robot(robot, dt, torque_limit)
+    from brax.generalized import pipeline
+
+    sys = brax_system(robot, dt)
+    n, dtype = robot.n, robot.a.dtype
+
+    def init(q, qd):
+        return pipeline.init(sys, _check("q", q, n, dtype), _check("qd", qd, n, dtype))
+
+    def step(state, tau):
+        _check_state(state, n, dtype)
+        tau = _saturate(_check("tau", tau, n, dtype), torque_limit)
+        return _brax_step(robot, sys, state, tau)
+
+    return Plant(init=init, step=step, dt=dt)
+
+
+def _brax_step(robot: Robot, sys, state, tau: jax.Array):
+    """One step of `brax_plant` (no checks; ``sys`` may be traced, e.g. its ``opt.timestep``)."""
+    from brax.generalized import pipeline
+
+    return pipeline.step(sys, state, tau - coulomb(robot, state.qd))
+
+
+def rollout(
+    plant: Plant, state: PlantState, torques: jax.Array
+) -> tuple[PlantState, tuple[jax.Array, jax.Array]]:
+    """Open-loop rollout under a torque sequence, ``lax.scan`` of ``plant.step``.
+
+    Args:
+      plant: a `Plant`.
+      state: the initial state.
+      torques: (num_steps, n), one torque per step.
+
+    Returns:
+      ``(final_state, (q, qd))`` with q, qd (num_steps, n) after each step. Closed loops (a
+      controller in the loop) belong to the experiments.
+    """
+
+    def body(s, tau):
+        s = plant.step(s, tau)
+        return s, (s.q, s.qd)
+
+    return jax.lax.scan(body, state, torques)
