@@ -1,0 +1,291 @@
+"""The MJCF model and the two plants against `dynamics` (spec `puma560.md` sections 2 and 4).
+
+Compiled objects are shared through module-scoped fixtures: one brax compile for the vmapped
+one-step rollout, one for the closed-loop comparison (dt and sys are traced, so halving dt reuses it).
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import dynamics  # noqa: E402
+from dynamics import mjcf  # noqa: E402
+from dynamics import plant as plants  # noqa: E402
+
+DT = 5e-4
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return dynamics.puma560()
+
+
+def _robots():
+    nominal = dynamics.puma560()
+    offsets = nominal._replace(offset=jnp.array([0.3, -0.2, 1.0, 0.5, -0.7, 2.0]))
+    general_inertia = nominal._replace(
+        I=nominal.I + 0.002 * jnp.array([[0, 1, 0.5], [1, 0, -0.3], [0.5, -0.3, 0]])[None]
+    )
+    return {
+        "nominal": nominal,
+        "perturbed": dynamics.perturb(nominal, scale=1.1),
+        "random": dynamics.perturb(nominal, key=jax.random.PRNGKey(3), spread=0.1),
+        "offsets": offsets,
+        "nondiag_I": general_inertia,
+    }
+
+
+def _states(robot, num, seed=0, tau_max=100.0):
+    rng = np.random.default_rng(seed)
+    qlim = np.asarray(robot.qlim)
+    n = robot.n
+    q = rng.uniform(qlim[:, 0], qlim[:, 1], (num, n))
+    qd = rng.uniform(-3.0, 3.0, (num, n))
+    qdd = rng.uniform(-10.0, 10.0, (num, n))
+    tau = rng.uniform(-tau_max, tau_max, (num, n))
+    return q, qd, qdd, tau
+
+
+# ---------------------------------------------------------------------------------------------
+# (1) MuJoCo on the patched model equals dynamics.
+
+
+@pytest.mark.parametrize("name", list(_robots()))
+def test_mujoco_inverse_and_forward_match_dynamics(name):
+    rob = _robots()[name]
+    model = mjcf.mj_model(rob, DT)
+    data = mujoco.MjData(model)
+    viscous = np.asarray(dynamics.friction_coefficients(rob)[0])
+    # eager vmap: compiling these per robot costs more than running them op by op
+    inv = jax.vmap(lambda q, qd, qdd: dynamics.rnea(rob, q, qd, qdd))
+    fwd = jax.vmap(lambda q, qd, tau: dynamics.forward_dynamics(rob, q, qd, tau))
+    coul = jax.vmap(lambda qd: plants.coulomb(rob, qd))
+    q, qd, qdd, tau = _states(rob, 200)
+    tau_ref = np.asarray(inv(q, qd, qdd)) + viscous * qd
+    qdd_ref = np.asarray(fwd(q, qd, tau))
+    coulomb = np.asarray(coul(qd))
+    err_inv = err_fwd = 0.0
+    for k in range(len(q)):
+        data.qpos[:], data.qvel[:], data.qacc[:] = q[k], qd[k], qdd[k]
+        mujoco.mj_inverse(model, data)
+        err_inv = max(err_inv, np.abs(data.qfrc_inverse - tau_ref[k]).max())
+        data.ctrl[:], data.qfrc_applied[:] = tau[k], -coulomb[k]
+        mujoco.mj_forward(model, data)
+        err_fwd = max(err_fwd, np.abs(data.qacc - qdd_ref[k]).max())
+    assert err_inv < 1e-10, err_inv  # measured ~5e-14 N m
+    assert err_fwd < 1e-10, err_fwd  # measured ~4e-13 rad/s^2 (|qdd| up to ~600)
+
+
+def test_mjcf_placeholder_and_inertials(robot):
+    xml = mjcf.mjcf_xml(robot, DT)
+    assert 'integrator="Euler"' in xml and 'timestep="0.0005"' in xml
+    model = mjcf.mj_model(robot, DT)
+    assert model.nu == model.nv == robot.n and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    np.testing.assert_allclose(model.dof_damping, dynamics.friction_coefficients(robot)[0], rtol=1e-15)
+    np.testing.assert_allclose(model.dof_armature, dynamics.armature(robot), rtol=1e-15)
+    np.testing.assert_allclose(model.opt.gravity, robot.gravity)
+    # The principal decomposition reproduces Rx(alpha) I Rx(alpha)^T, link 3's inconsistent one too.
+    _, _, iquat, moments = mjcf.link_inertials(robot)
+    for i in range(robot.n):
+        v = np.zeros(9)
+        mujoco.mju_quat2Mat(v, iquat[i])
+        v = v.reshape(3, 3)
+        ca, sa = np.cos(robot.alpha[i]), np.sin(robot.alpha[i])
+        rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+        np.testing.assert_allclose(
+            v @ np.diag(moments[i]) @ v.T, rx @ np.asarray(robot.I[i]) @ rx.T, atol=1e-15
+        )
+
+
+def test_mjcf_rejects_bad_input(robot):
+    batched = jax.tree.map(lambda x: jnp.stack([x, x]), robot)
+    with pytest.raises(ValueError):
+        mjcf.mjcf_xml(batched)
+    with pytest.raises(ValueError):
+        mjcf.mj_model(robot, dt=-1.0)
+    with pytest.raises(ValueError):
+        jax.jit(lambda r: mjcf.mjcf_xml(r))(robot)
+
+
+# ---------------------------------------------------------------------------------------------
+# (2) and (5): one step, vmapped, jitted and scanned, for both plants.
+
+NUM_STATES = 16
+
+
+@pytest.fixture(scope="module")
+def plant_pair(robot):
+    return plants.native_plant(robot, DT), plants.brax_plant(robot, DT)
+
+
+@pytest.fixture(scope="module")
+def one_step(robot, plant_pair):
+    """Both plants, vmapped over NUM_STATES random states, one step via `rollout` (a scan)."""
+    q, qd, _, tau = _states(robot, NUM_STATES, seed=1)
+    out = {}
+    for name, plant in zip(("native", "brax"), plant_pair, strict=True):
+        fn = jax.jit(
+            jax.vmap(lambda q, qd, tau, p=plant: plants.rollout(p, p.init(q, qd), tau[None]))
+        )
+        out[name] = fn(q, qd, tau)
+    return (q, qd, tau), out
+
+
+def test_brax_one_step_acceleration_is_forward_dynamics(robot, one_step):
+    (q, qd, tau), out = one_step
+    final, _ = out["brax"]
+    qdd_ref = jax.vmap(lambda q, qd, tau: dynamics.forward_dynamics(robot, q, qd, tau))(q, qd, tau)
+    err = np.abs(np.asarray(final.qdd) - np.asarray(qdd_ref)).max()
+    assert err < 1e-9, err  # measured ~1e-13 rad/s^2
+    # and the semi-implicit Euler update that follows it
+    np.testing.assert_allclose(final.qd, qd + DT * np.asarray(qdd_ref), atol=1e-12)
+    np.testing.assert_allclose(final.q, q + DT * np.asarray(final.qd), atol=1e-14)
+
+
+def test_vmap_jit_scan_shapes(robot, one_step):
+    (q, qd, tau), out = one_step
+    n = robot.n
+    for name in ("native", "brax"):
+        final, (qs, qds) = out[name]
+        assert final.q.shape == final.qd.shape == (NUM_STATES, n), name
+        assert qs.shape == qds.shape == (NUM_STATES, 1, n), name
+        np.testing.assert_array_equal(qs[:, 0], final.q)
+    # The two plants take nearly the same step (Euler vs RK4: O(dt^2) per step).
+    dq = np.abs(np.asarray(out["native"][0].q) - np.asarray(out["brax"][0].q)).max()
+    assert dq < 1e-4, dq
+
+
+def test_native_step_unbatched_matches_vmapped(robot, plant_pair, one_step):
+    native, _ = plant_pair
+    (q, qd, tau), out = one_step
+    s = native.step(native.init(q[0], qd[0]), tau[0])  # eager
+    np.testing.assert_allclose(s.q, out["native"][0].q[0], atol=1e-15)
+    np.testing.assert_allclose(s.qd, out["native"][0].qd[0], atol=1e-12)
+
+
+def test_shape_errors(robot, plant_pair):
+    native, brax = plant_pair
+    n = robot.n
+    for p in (native, brax):
+        with pytest.raises(ValueError):
+            p.init(jnp.zeros(n - 1), jnp.zeros(n))
+        with pytest.raises(ValueError):
+            p.init(jnp.zeros((2, n)), jnp.zeros((2, n)))
+    s = native.init(jnp.zeros(n), jnp.zeros(n))
+    with pytest.raises(ValueError):
+        native.step(s, jnp.zeros((2, n)))
+    with pytest.raises(ValueError):
+        native.step(plants.NativeState(jnp.zeros(n + 1), jnp.zeros(n + 1)), jnp.zeros(n))
+    with pytest.raises(ValueError):
+        jax.jit(brax.step)(s, jnp.zeros(n + 1))
+    batched = jax.tree.map(lambda x: jnp.stack([x, x]), robot)
+    for make in (plants.native_plant, plants.brax_plant):
+        with pytest.raises(ValueError):
+            make(batched)
+        with pytest.raises(ValueError):
+            make(robot, dt=0.0)
+    with pytest.raises(ValueError):
+        plants.native_plant(robot, torque_limit=jnp.ones(n + 1))
+
+
+def test_torque_limit_saturates(robot):
+    n = robot.n
+    limit = jnp.array([97.6, 186.4, 89.4, 24.2, 20.1, 21.3])
+    sat = plants.native_plant(robot, DT, torque_limit=limit)
+    raw = plants.native_plant(robot, DT)
+    s0 = raw.init(jnp.zeros(n), jnp.zeros(n))
+    big = 1e3 * jnp.ones(n)
+    np.testing.assert_allclose(sat.step(s0, big).qd, raw.step(s0, limit).qd, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------
+# (3) Closed loop: brax (Euler, first order) against native (RK4) under the same PD law.
+
+T_LOOP = 1.0
+
+
+def _pd(robot, q0):
+    m_diag = jnp.diag(dynamics.mass_matrix(robot, q0))
+    kp, kd = 100.0 * m_diag, 20.0 * m_diag  # natural frequency 10 rad/s, damping ratio 1
+    amp = jnp.array([0.4, 0.3, 0.3, 0.5, 0.4, 0.6])
+    omega = 2.0 * jnp.pi * 0.5
+
+    def control(t, q, qd):
+        q_des = q0 + amp * jnp.sin(omega * t)
+        qd_des = amp * omega * jnp.cos(omega * t)
+        return dynamics.gravity(robot, q) + kp * (q_des - q) + kd * (qd_des - qd)
+
+    return control
+
+
+Q0 = np.deg2rad([0.0, 33.4, -192.0, 0.0, 68.6, 0.0])
+
+
+@pytest.fixture(scope="module")
+def closed_loop(robot, plant_pair):
+    """A jitted loop running both plants side by side; dt, num_steps and brax's sys are traced."""
+    sys = plants.brax_system(robot, DT)
+    q0 = jnp.asarray(Q0)
+    control = _pd(robot, q0)
+    native, brax = plant_pair
+
+    @jax.jit
+    def run(sys, dt, num_steps):
+        def body(k, carry):
+            ns, bs, err = carry
+            t = k * dt
+            ns = plants._rk4_step(robot, dt, ns, control(t, ns.q, ns.qd))
+            bs = plants._brax_step(robot, sys, bs, control(t, bs.q, bs.qd))
+            return ns, bs, jnp.maximum(err, jnp.abs(ns.q - bs.q))
+
+        init = (native.init(q0, jnp.zeros(6)), brax.init(q0, jnp.zeros(6)), jnp.zeros(6))
+        return jax.lax.fori_loop(0, num_steps, body, init)
+
+    def at(dt):
+        s = sys.replace(opt=sys.opt.replace(timestep=jnp.asarray(dt)))
+        ns, bs, err = run(s, jnp.asarray(dt), int(round(T_LOOP / dt)))
+        return np.asarray(err), ns, bs
+
+    return at
+
+
+def test_brax_and_native_closed_loop_agree_first_order(closed_loop):
+    err1, ns1, bs1 = closed_loop(DT)
+    err2, _, _ = closed_loop(DT / 2)
+    # Both loops stay bounded and track (sanity), and brax - native shrinks like dt (Euler).
+    assert np.all(np.isfinite(np.asarray(ns1.q))) and np.all(np.isfinite(np.asarray(bs1.q)))
+    assert err1.max() < 2e-3, err1  # measured max over 1 s and joints: see docs/plant_notes.md
+    ratio = err1.max() / err2.max()
+    assert 1.6 < ratio < 2.5, (err1, err2)
+
+
+# ---------------------------------------------------------------------------------------------
+# (4) RK4 is 4th order on a smooth case (no Coulomb friction, constant torque).
+
+
+def test_native_rk4_fourth_order(robot):
+    smooth = robot._replace(Tc=jnp.zeros_like(robot.Tc))
+    q0 = jnp.asarray(Q0)
+    tau = dynamics.gravity(smooth, q0) + jnp.array([20.0, -15.0, 5.0, 0.5, -0.5, 0.3])
+    state0 = plants.NativeState(q0, jnp.array([0.5, -0.5, 0.8, 1.0, -1.0, 1.5]))
+    horizon = 0.4
+
+    @jax.jit
+    def run(dt, num_steps):
+        return jax.lax.fori_loop(
+            0, num_steps, lambda _, s: plants._rk4_step(smooth, dt, s, tau), state0
+        )
+
+    def final(dt):
+        s = run(jnp.asarray(dt), int(round(horizon / dt)))
+        return np.concatenate([s.q, s.qd])
+
+    ref = final(5e-4)
+    errs = [np.abs(final(dt) - ref).max() for dt in (1.6e-2, 8e-3, 4e-3)]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((orders > 3.6) & (orders < 4.4)), (errs, orders)
