@@ -1,0 +1,29 @@
+"""The Puma 560 (and any standard-DH revolute chain) in JAX: kinematics, dynamics and plants.
+
+All functions are pure, jit-able, vmappable over states and over robots, and differentiable.
+They are meant for float64: enable it with ``jax.config.update("jax_enable_x64", True)`` before
+creating a robot (this package never flips it for you).
+"""
+
+from dynamics.friction import friction
+from dynamics.kinematics import fkine, link_frames
+from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
+from dynamics.rnea import rnea
+from dynamics.robot import Robot, armature, friction_coefficients, perturb, puma560
+
+__all__ = [
+    "Robot",
+    "armature",
+    "bias_forces",
+    "fkine",
+    "forward_dynamics",
+    "friction",
+    "friction_coefficients",
+    "gravity",
+    "inverse_dynamics",
+    "link_frames",
+    "mass_matrix",
+    "perturb",
+    "puma560",
+    "rnea",
+]

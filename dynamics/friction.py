@@ -1,0 +1,22 @@
+"""Joint friction: viscous plus asymmetric Coulomb, joint side (spec `puma560.md` section 1)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dynamics.robot import Robot, check_joint_vector, friction_coefficients
+
+
+def friction(robot: Robot, qd) -> jax.Array:
+    """Torque needed to overcome friction, tau_f = G^2 B qd + |G| Tc(sign qd), (n,).
+
+    Tc(s) is Tc+ for qd > 0, Tc- (< 0) for qd < 0 and exactly 0 for qd = 0, as RTB's ``rne`` adds it.
+    This is the negative of RTB's ``Puma560().friction(qd)``, which returns the torque friction
+    exerts on the joint. Its derivative is the viscous term G^2 B (the Coulomb step has zero slope
+    away from qd = 0).
+    """
+    qd = check_joint_vector(robot, "qd", qd)
+    viscous, coulomb_pos, coulomb_neg = friction_coefficients(robot)
+    coulomb = jnp.where(qd > 0, coulomb_pos, jnp.where(qd < 0, coulomb_neg, 0.0))
+    return viscous * qd + coulomb
