@@ -81,6 +81,24 @@ def test_mujoco_inverse_and_forward_match_dynamics(name):
     assert err_fwd < 1e-10, err_fwd  # measured ~4e-13 rad/s^2 (|qdd| up to ~600)
 
 
+def test_native_aba_equals_forward_dynamics():
+    robots = _robots()
+    q, qd, _, tau = _states(robots["nominal"], 100, seed=2)
+    ref = {
+        k: jax.vmap(lambda q, qd, t, r=r: dynamics.forward_dynamics(r, q, qd, t))(q, qd, tau)
+        for k, r in robots.items()
+    }
+    # robot traced (one compile for all robots), and robot closed over (zeros folded at trace time)
+    traced = jax.jit(jax.vmap(plants._aba, in_axes=(None, 0, 0, 0)))
+    for k, r in robots.items():
+        err = np.abs(np.asarray(traced(r, q, qd, tau)) - np.asarray(ref[k])).max()
+        assert err < 1e-10, (k, err)  # measured ~3e-13 rad/s^2 (|qdd| up to ~600)
+    nominal = robots["nominal"]
+    closed = jax.jit(jax.vmap(lambda q, qd, t: plants._aba(nominal, q, qd, t)))
+    err = np.abs(np.asarray(closed(q, qd, tau)) - np.asarray(ref["nominal"])).max()
+    assert err < 1e-10, err
+
+
 def test_mjcf_placeholder_and_inertials(robot):
     xml = mjcf.mjcf_xml(robot, DT)
     assert 'integrator="Euler"' in xml and 'timestep="0.0005"' in xml
