@@ -14,6 +14,7 @@ from jlwpr._src.metric import (
     scale_by_transient,
 )
 from jlwpr._src.params import LWPRConfig, LWPRParams, make_config, make_params
+from jlwpr._src.prior import PriorLearner, create_from_prior, prior_learner
 from jlwpr._src.predict import predict, predict_jacobian
 from jlwpr._src.state import LWPRState, RFState, init, num_rfs
 from jlwpr._src.update import add_rf, fit, update
@@ -24,8 +25,10 @@ __all__ = [
     "LWPRParams",
     "LWPRRateState",
     "LWPRState",
+    "PriorLearner",
     "RFState",
     "add_rf",
+    "create_from_prior",
     "dist_derivatives",
     "fit",
     "init",
@@ -35,6 +38,7 @@ __all__ = [
     "num_rfs",
     "predict",
     "predict_jacobian",
+    "prior_learner",
     "reference_metric_optimizer",
     "save",
     "scale_by_lwpr_rate",

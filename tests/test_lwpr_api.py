@@ -83,6 +83,7 @@ def test_determinism(stream):
     s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
     a, ya = jlwpr.fit(s, X, Y)
     b, yb = jlwpr.fit(s, X, Y)
+    assert np.all(np.isfinite(np.asarray(ya)))
     assert _leaves_equal(a, b) and np.array_equal(ya, yb)
 
 
@@ -244,7 +245,7 @@ def test_pruning(rule):
     t = jlwpr.init(1, 1, capacity=4, w_prune=0.5, init_D=4.0, prune=rule)
     t = jlwpr.add_rf(t, jnp.zeros(1), 0.0)
     t = jlwpr.add_rf(t, jnp.zeros(1), 0.0)
-    t = t._replace(rfs=t.rfs._replace(D=t.rfs.D.at[0, 1].set(9.0), M=t.rfs.M.at[0, 1].set(3.0)))
+    t = t.with_rfs(t.rfs._replace(D=t.rfs.D.at[0, 1].set(9.0), M=t.rfs.M.at[0, 1].set(3.0)))
     t, _ = jlwpr.update(t, jnp.zeros(1), jnp.zeros(1))
     kept = np.asarray(t.rfs.D[0, :2, 0])[np.asarray(t.rfs.active[0, :2])]
     assert int(t.n_pruned[0]) == 1 and kept.size == 1

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from . import metric as metric_lib
 from .params import LWPRConfig, LWPRParams
-from .state import RFState
+from .state import RFState, layout
 
 
 def tree_where(pred: jax.Array, a: Any, b: Any) -> Any:
@@ -154,44 +154,65 @@ def make_rf(
     )
 
 
-def write_rf(rfs: RFState, rf: RFState, do: jax.Array) -> tuple[RFState, jax.Array, jax.Array]:
-    """Write ``rf`` into the first free slot of one output's RF set, if ``do`` and a slot is free.
+def take_rows(a: jax.Array, idx: jax.Array) -> jax.Array:
+    """Rows ``a[idx]`` for in-bounds indices (a fast gather on CPU)."""
+    return a.at[idx].get(mode="promise_in_bounds", unique_indices=True)
 
-    Cost O(size of one RF). When the capacity is full nothing is overwritten.
+
+def put_rows(a: jax.Array, idx: jax.Array, b: jax.Array) -> jax.Array:
+    """``a.at[idx].set(b)`` for unique in-bounds indices (an in-place scatter on CPU)."""
+    return a.at[idx].set(b, mode="promise_in_bounds", unique_indices=True)
+
+
+def write_new(
+    cfg: LWPRConfig,
+    flf: jax.Array,
+    itf: jax.Array,
+    active: jax.Array,
+    rf: RFState,
+    do: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Write one new RF per output into that output's first free slot, where ``do`` (spec §8).
+
+    Cost O(n_out · size of one RF). When an output's capacity is full nothing is overwritten and
+    the RF is refused.
 
     Args:
-      rfs: one output's RFs, leading axis K.
-      rf: the RF to write (no leading axes).
-      do: whether to write.
+      cfg: configuration.
+      flf, itf: packed float / int rows of all slots, flattened to (n_out · K_max, ·).
+      active: (n_out, K_max) live mask.
+      rf: the new RFs, leading axis n_out.
+      do: (n_out,) whether to create.
 
     Returns:
-      (rfs', written, refused): the new set and two flags.
+      (flf', itf', written, refused), the flags of shape (n_out,).
     """
-    free = ~rfs.active
-    has_free = jnp.any(free)
-    slot = jnp.argmax(free)
+    lay = layout(cfg)
+    free = ~active
+    has_free = jnp.any(free, axis=-1)
+    slot = jnp.argmax(free, axis=-1).astype(jnp.int32)
     written = do & has_free
-    old = jax.tree_util.tree_map(lambda a: a[slot], rfs)
-    new = tree_where(written, rf, old)
-    rfs = jax.tree_util.tree_map(lambda a, b: a.at[slot].set(b), rfs, new)
-    return rfs, written, do & ~has_free
+    g = slot + jnp.arange(cfg.n_out, dtype=jnp.int32) * cfg.capacity
+    nf, ni = lay.pack(rf, flf.dtype)
+    nf = jnp.where(written[:, None], nf, take_rows(flf, g))
+    ni = jnp.where(written[:, None], ni, take_rows(itf, g))
+    return put_rows(flf, g, nf), put_rows(itf, g, ni), written, do & ~has_free
 
 
 def template_or_init(
     cfg: LWPRConfig,
     params: LWPRParams,
-    rfs: RFState,
+    tmpl: RFState,
     x: jax.Array,
     y: jax.Array,
     w_max: jax.Array,
-    i_max: jax.Array,
 ) -> RFState:
     """The new RF of the reference's creation rule at x̂ (spec §3.3, §5.2).
 
-    If w_max > 0.1 w_gen and RF[i_max] is trustworthy, copy its D, M, α and nReg and its beta0;
-    otherwise D = init_D, M = init_M, α = init_alpha, beta0 = ŷ, R = 2 (1 if N = 1).
+    If w_max > 0.1 w_gen and the most active RF ``tmpl`` is trustworthy, copy its D, M, α and
+    nReg and its beta0; otherwise D = init_D, M = init_M, α = init_alpha, beta0 = ŷ,
+    R = 2 (1 if N = 1). (One output; ``tmpl`` without leading axes.)
     """
-    tmpl = jax.tree_util.tree_map(lambda a: a[i_max], rfs)
     use = (w_max > 0.1 * params.w_gen) & tmpl.trustworthy & tmpl.active
     M = jnp.where(use, tmpl.M, params.init_M)
     D = jnp.where(use, tmpl.D, params.init_D)
@@ -203,18 +224,19 @@ def template_or_init(
     return make_rf(cfg, params, x, M, D, None, beta0, n_reg)
 
 
-def prune_index(cfg: LWPRConfig, rfs: RFState, i_max: jax.Array, i_sec: jax.Array) -> jax.Array:
-    """Which of (i_max, i_sec) to prune (spec §3.3).
+def prune_index(
+    cfg: LWPRConfig, D_max: jax.Array, D_sec: jax.Array, i_max: jax.Array, i_sec: jax.Array
+) -> jax.Array:
+    """Which of (i_max, i_sec), with metrics D_max, D_sec, to prune (spec §3.3).
 
     ``"narrower"`` (default, Matlab/doc): remove the larger trace(D); ``"wider"`` (C library):
     remove the smaller trace. Ties remove i_sec, as the C code does.
     """
 
-    def tr(i: jax.Array) -> jax.Array:
-        Di = rfs.D[i]
-        return jnp.sum(Di) if cfg.diag_only else jnp.trace(Di)
+    def tr(D: jax.Array) -> jax.Array:
+        return jnp.sum(D, -1) if cfg.diag_only else jnp.trace(D, axis1=-2, axis2=-1)
 
-    t_max, t_sec = tr(i_max), tr(i_sec)
+    t_max, t_sec = tr(D_max), tr(D_sec)
     if cfg.prune == "narrower":
         return jnp.where(t_max > t_sec, i_max, i_sec)
     return jnp.where(t_max < t_sec, i_max, i_sec)

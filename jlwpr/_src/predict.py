@@ -11,7 +11,8 @@ import jax.numpy as jnp
 from . import kernels
 from .params import LWPRConfig
 from .regression import project, used_directions
-from .state import LWPRState, RFState
+from .add_prune import take_rows
+from .state import LWPRState, RFState, layout
 
 
 def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -30,34 +31,46 @@ def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tupl
     return yk, sigma2
 
 
-def predict_output(
-    cfg: LWPRConfig, rfs: RFState, x: jax.Array, cutoff: jax.Array, dense: bool
+def predict_store(
+    cfg: LWPRConfig, fl: jax.Array, it: jax.Array, x: jax.Array, cutoff: jax.Array, dense: bool
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """One output's normalised prediction, confidence and w_max at normalised x̂ (spec §4).
+    """All outputs' normalised prediction, confidence and w_max at normalised x̂ (spec §4).
 
     RFs with w > cutoff that are trustworthy contribute ŷ = Σ w_k ŷ_k / Σ w_k (0 if none);
     conf = sqrt(|Σ w σ² + Σ w ŷ_k² − (Σ w ŷ_k)²/Σ w|) / Σ w (1e20 if none).
-    Unless ``dense``, only the ``cfg.top_k`` most active RFs are visited.
+    Unless ``dense``, only the ``cfg.top_k`` most active RFs of each output are visited.
+
+    Returns:
+      (ŷ, conf, w_max), each (n_out,).
     """
-    w, _, _, _ = kernels.activations(rfs.c, rfs.D, rfs.active, x, cfg.diag_only, cfg.kernel)
+    lay = layout(cfg)
+    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
+    view = lay.unpack(fl.reshape(O, K, -1), it.reshape(O, K, -1))
+    w, _, _, _ = jax.vmap(
+        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
+    )(view.c, view.D, view.active)
     if dense:
-        wk, sub = w, rfs
+        wk, sub = w.reshape(-1), jax.tree_util.tree_map(lambda a: a.reshape((O * K,) + a.shape[2:]), view)
+        A = K
     else:
-        wk, idx = jax.lax.top_k(w, cfg.top_k)
-        sub = jax.tree_util.tree_map(lambda a: a[idx], rfs)
+        wk, idx = jax.lax.top_k(w, A)
+        g = (idx.astype(jnp.int32) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
+        sub = lay.unpack(take_rows(fl, g), take_rows(it, g))
+        wk = wk.reshape(-1)
     yk, sig2 = jax.vmap(lambda rf, ww: rf_predict(cfg, rf, x, ww))(sub, wk)
-    contrib = (wk > cutoff) & sub.trustworthy
+    contrib = ((wk > cutoff) & sub.trustworthy).reshape(O, A)
+    wk, yk, sig2 = wk.reshape(O, A), yk.reshape(O, A), sig2.reshape(O, A)
     wc = jnp.where(contrib, wk, 0.0)
-    sw = jnp.sum(wc)
+    sw = jnp.sum(wc, 1)
     has = sw > 0
     sw_safe = jnp.where(has, sw, 1.0)
     yk = jnp.where(contrib, yk, 0.0)
-    swy = jnp.sum(wc * yk)
+    swy = jnp.sum(wc * yk, 1)
     yp = jnp.where(has, swy / sw_safe, 0.0)
     sig2 = jnp.where(contrib, sig2, 0.0)
-    var = jnp.abs(jnp.sum(wc * sig2) + jnp.sum(wc * yk * yk) - swy * swy / sw_safe)
+    var = jnp.abs(jnp.sum(wc * sig2, 1) + jnp.sum(wc * yk * yk, 1) - swy * swy / sw_safe)
     conf = jnp.where(has, jnp.sqrt(var) / sw_safe, 1e20)
-    return yp, conf, jnp.max(w)
+    return yp, conf, jnp.max(w, 1)
 
 
 def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool):
@@ -65,7 +78,7 @@ def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool):
     dt = p.w_gen.dtype
     x = jnp.asarray(x, dt)
     xn = x / p.norm_in
-    yp, conf, w_max = jax.vmap(lambda r: predict_output(cfg, r, xn, cutoff, dense))(state.rfs)
+    yp, conf, w_max = predict_store(cfg, state.rf_float, state.rf_int, xn, cutoff, dense)
     return yp * p.norm_out, conf * p.norm_out, w_max
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -47,14 +50,83 @@ class RFState(NamedTuple):
     r: jax.Array  #: (R,) memory terms of the metric gradient.
 
 
+class Field(NamedTuple):
+    """Where one RF leaf lives in the packed per-RF rows."""
+
+    kind: str  #: "f" (float block) or "i" (int32 block).
+    offset: int
+    shape: tuple[int, ...]
+    dtype: str  #: original dtype name ("bool", "int32", or "float").
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static packing of one RF into a float row and an int32 row (for one gather per block)."""
+
+    treedef: Any
+    fields: tuple[Field, ...]
+    n_float: int
+    n_int: int
+
+    def unpack(self, fl: jax.Array, it: jax.Array) -> RFState:
+        """RFState with the leading axes of ``fl[..., :]`` (views; free inside a fusion)."""
+        lead = fl.shape[:-1]
+        out = []
+        for f in self.fields:
+            size = math.prod(f.shape)
+            src = fl if f.kind == "f" else it
+            a = src[..., f.offset : f.offset + size].reshape(lead + f.shape)
+            if f.dtype == "bool":
+                a = a != 0
+            elif f.kind == "i":
+                a = a.astype(f.dtype)
+            out.append(a)
+        return jax.tree_util.tree_unflatten(self.treedef, out)
+
+    def pack(self, rfs: RFState, dtype: Any) -> tuple[jax.Array, jax.Array]:
+        """Inverse of :meth:`unpack`: (float rows, int32 rows) with the leading axes of ``rfs.c``."""
+        leaves = jax.tree_util.tree_leaves(rfs)
+        lead = jnp.shape(rfs.c)[:-1]
+        fs, is_ = [], []
+        for f, a in zip(self.fields, leaves, strict=True):
+            a = jnp.broadcast_to(a, lead + f.shape).reshape(lead + (-1,))
+            if f.kind == "f":
+                fs.append(a.astype(dtype))
+            else:
+                is_.append(a.astype(jnp.int32))
+        return jnp.concatenate(fs, -1), jnp.concatenate(is_, -1)
+
+
+@functools.lru_cache(maxsize=None)
+def layout(cfg: LWPRConfig) -> Layout:
+    """The packing of an RF for ``cfg`` (shapes only; cached per config)."""
+    params = make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, dtype=jnp.float32)
+    one = jax.eval_shape(lambda: _single_empty_rf(cfg, params, jnp.float32))
+    leaves, treedef = jax.tree_util.tree_flatten(one)
+    fields, nf, ni = [], 0, 0
+    for a in leaves:
+        size = math.prod(a.shape)
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            fields.append(Field("f", nf, tuple(a.shape), "float"))
+            nf += size
+        else:
+            fields.append(Field("i", ni, tuple(a.shape), str(a.dtype)))
+            ni += size
+    return Layout(treedef=treedef, fields=tuple(fields), n_float=nf, n_int=ni)
+
+
 class LWPRState(NamedTuple):
     """A whole LWPR model: RFs, hyperparameters, counters and the static config.
 
-    ``config`` is a static pytree node (no leaves), so ``jit`` caches on it and ``vmap`` over a
-    state with batched ``params`` (or counters/RFs) needs a single compilation.
+    The RFs are stored packed, one float row and one int32 row per slot (``rf_float``,
+    ``rf_int``, leading axis n_out·K_max), so that the active set is one gather and one
+    scatter; ``state.rfs`` unpacks them into an :class:`RFState` and ``state.with_rfs(rfs)``
+    packs an edited one back. ``config`` is a static pytree node (no leaves), so ``jit`` caches
+    on it and ``vmap`` over a state with batched ``params`` needs a single compilation.
     """
 
-    rfs: RFState  #: stacked RFs, leading axes (n_out, K_max).
+    rf_float: jax.Array  #: (n_out·K_max, F) packed float fields of the RFs (output-major).
+    rf_int: jax.Array  #: (n_out·K_max, F_i) packed int/bool fields of the RFs.
     params: LWPRParams  #: numeric hyperparameters (array leaves).
     n_data: jax.Array  #: () int32, accepted samples.
     n_skipped: jax.Array  #: () int32, samples skipped because x or y was not finite.
@@ -63,47 +135,67 @@ class LWPRState(NamedTuple):
     n_saturated: jax.Array  #: (n_out,) int32, updates whose active set was full (see deviations).
     config: LWPRConfig  #: static shapes and switches.
 
+    @property
+    def rfs(self) -> RFState:
+        """The RFs as an :class:`RFState` with leading axes (..., n_out, K_max)."""
+        c = self.config
+        fl, it = self.rf_float, self.rf_int
+        shape = fl.shape[:-2] + (c.n_out, c.capacity)
+        return layout(c).unpack(fl.reshape(shape + fl.shape[-1:]), it.reshape(shape + it.shape[-1:]))
 
-def empty_rfs(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFState:
-    """All-empty RF slots of shape (n_out, K_max, ...) (every slot inactive)."""
-    N, R, K, O = cfg.n_in, cfg.max_reg, cfg.capacity, cfg.n_out
+    def with_rfs(self, rfs: RFState) -> LWPRState:
+        """A copy of the state holding ``rfs`` (an edited ``state.rfs``)."""
+        fl, it = layout(self.config).pack(rfs, self.rf_float.dtype)
+        lead = fl.shape[:-3]
+        return self._replace(
+            rf_float=fl.reshape(lead + (-1, fl.shape[-1])), rf_int=it.reshape(lead + (-1, it.shape[-1]))
+        )
+
+
+def _single_empty_rf(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFState:
+    """One empty (inactive) RF slot, no leading axes."""
+    N, R = cfg.n_in, cfg.max_reg
     ms = cfg.metric_shape
-
-    def z(*shape: int) -> jax.Array:
-        return jnp.zeros((O, K, *shape), dtype)
-
     tx = metric_lib.metric_optimizer_for(cfg, params)
-    opt1 = tx.init(jnp.zeros(ms, dtype))
-    opt = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(jnp.asarray(a), (O, K, *jnp.shape(a))), opt1
-    )
+    z = functools.partial(jnp.zeros, dtype=dtype)
     return RFState(
-        active=jnp.zeros((O, K), bool),
-        n_reg=jnp.zeros((O, K), jnp.int32),
-        trustworthy=jnp.zeros((O, K), bool),
-        seeded=jnp.zeros((O, K), bool),
-        c=z(N),
-        M=z(*ms),
-        D=z(*ms),
-        opt=opt,
-        mean_x=z(N),
-        var_x=z(N),
-        beta0=z(),
-        U=z(R, N),
-        P=z(R, N),
-        beta=z(R),
-        SXresYres=z(R, N),
-        SSXres=z(R, N),
-        SSs2=z(R),
-        SSYres=z(R),
-        sum_w=z(R),
-        n_data=z(R),
-        lam=z(R),
-        sum_e_cv2=z(R),
-        sum_e2=z(),
-        SSp=z(),
-        H=z(R),
-        r=z(R),
+        active=jnp.zeros((), bool),
+        n_reg=jnp.zeros((), jnp.int32),
+        trustworthy=jnp.zeros((), bool),
+        seeded=jnp.zeros((), bool),
+        c=z((N,)),
+        M=z(ms),
+        D=z(ms),
+        opt=tx.init(z(ms)),
+        mean_x=z((N,)),
+        var_x=z((N,)),
+        beta0=z(()),
+        U=z((R, N)),
+        P=z((R, N)),
+        beta=z((R,)),
+        SXresYres=z((R, N)),
+        SSXres=z((R, N)),
+        SSs2=z((R,)),
+        SSYres=z((R,)),
+        sum_w=z((R,)),
+        n_data=z((R,)),
+        lam=z((R,)),
+        sum_e_cv2=z((R,)),
+        sum_e2=z(()),
+        SSp=z(()),
+        H=z((R,)),
+        r=z((R,)),
+    )
+
+
+def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> tuple[jax.Array, jax.Array]:
+    """Packed all-empty RF slots: (n_out·K_max, F) floats and (n_out·K_max, F_i) ints."""
+    lay = layout(cfg)
+    fl, it = lay.pack(_single_empty_rf(cfg, params, dtype), dtype)
+    shape = (cfg.n_out * cfg.capacity,)
+    return (
+        jnp.broadcast_to(fl, shape + fl.shape[-1:]) + jnp.zeros((), dtype),
+        jnp.broadcast_to(it, shape + it.shape[-1:]) + jnp.zeros((), jnp.int32),
     )
 
 
@@ -172,8 +264,10 @@ def init(
     dt = jnp.result_type(params.w_gen)
     zi = jnp.zeros((), jnp.int32)
     zo = jnp.zeros((n_out,), jnp.int32)
+    fl, it = empty_store(cfg, params, dt)
     return LWPRState(
-        rfs=empty_rfs(cfg, params, dt),
+        rf_float=fl,
+        rf_int=it,
         params=params,
         n_data=zi,
         n_skipped=zi,
@@ -186,4 +280,4 @@ def init(
 
 def num_rfs(state: LWPRState) -> jax.Array:
     """Number of live RFs per output, shape (..., n_out)."""
-    return jnp.sum(state.rfs.active, axis=-1)
+    return jnp.sum(state.rfs.active, axis=-1).astype(jnp.int32)

@@ -8,61 +8,113 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import add_prune
-from . import kernels
+from . import add_prune, kernels
+from .add_prune import put_rows, take_rows
 from .params import LWPRConfig, LWPRParams
 from .regression import update_rf
-from .state import LWPRState, RFState
+from .state import LWPRState, layout
 
 
-def update_output(
+def update_store(
     cfg: LWPRConfig,
     params: LWPRParams,
-    rfs: RFState,
+    fl: jax.Array,
+    it: jax.Array,
     x: jax.Array,
     y: jax.Array,
     ok: jax.Array,
-) -> tuple[RFState, jax.Array, jax.Array, jax.Array, jax.Array]:
-    """One output's step ``lwpr_aux_update_one`` on its K_max slots (spec §3.1–§3.4).
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """All outputs' step ``lwpr_aux_update_one`` on the packed RF store (spec §3.1–§3.4).
 
-    Activations of all slots (O(K·N) with a diagonal metric), then a static active set: the
-    ``cfg.top_k`` most active slots are gathered, those with w > 0.001 are updated (vmapped),
-    and scattered back; then at most one RF is added (if w_max ≤ w_gen) or one pruned (if
+    Per output: activations of all K_max slots (O(K·N) with a diagonal metric), then a static
+    active set: the ``cfg.top_k`` most active slots of every output are gathered (one gather of
+    n_out·top_k packed rows), those with w > 0.001 are updated (vmapped), and scattered back;
+    then at most one RF per output is added (if w_max ≤ w_gen) or one pruned (if
     w_sec > w_prune). Nothing changes where ``ok`` is False.
 
     Args:
       cfg, params: configuration and hyperparameters.
-      rfs: this output's RFs (leading axis K).
-      x: (N,) normalised input; y: normalised target ŷ; ok: accept the sample.
+      fl, it: (n_out·K, F) and (n_out·K, F_i) packed RFs (output-major).
+      x: (N,) normalised input; y: (n_out,) normalised targets ŷ; ok: accept the sample.
 
     Returns:
-      (rfs', ŷ_p, refused, pruned, saturated): new RFs, the a-posteriori prediction
-      (normalised), and three flags for the counters.
+      (fl', it', ŷ_p, refused, pruned, saturated): the new store, the (n_out,) a-posteriori
+      predictions (normalised) and three (n_out,) flags for the counters.
     """
-    w, dw, ddw, _ = kernels.activations(rfs.c, rfs.D, rfs.active, x, cfg.diag_only, cfg.kernel)
-    wk, idx = jax.lax.top_k(w, cfg.top_k)
-    w_max, i_max, w_sec, i_sec = wk[0], idx[0], wk[1], idx[1]
-    upd = ok & (wk > 0.001)
-    sub = jax.tree_util.tree_map(lambda a: a[idx], rfs)
-    new, yp_rf = jax.vmap(
-        lambda rf, a, b, c: update_rf(cfg, params, rf, x, y, a, b, c)
-    )(sub, wk, dw[idx], ddw[idx])
+    lay = layout(cfg)
+    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
+    view = lay.unpack(fl.reshape(O, K, -1), it.reshape(O, K, -1))
+    w, dw, ddw, _ = jax.vmap(
+        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
+    )(view.c, view.D, view.active)
+    wk, idx = jax.lax.top_k(w, A)  # (O, A)
+    base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
+    g = (idx.astype(jnp.int32) + base).reshape(-1)
+    flf, itf = fl, it
+    sub = lay.unpack(take_rows(flf, g), take_rows(itf, g))
+    wf = wk.reshape(-1)
+    dwf = jnp.take_along_axis(dw, idx, 1).reshape(-1)
+    ddwf = jnp.take_along_axis(ddw, idx, 1).reshape(-1)
+    yf = jnp.repeat(y, A)
+    new, yp_rf = jax.vmap(lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c))(
+        sub, yf, wf, dwf, ddwf
+    )
+    upd = ok & (wf > 0.001)
     new = add_prune.tree_where(upd, new, sub)
-    rfs = jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), rfs, new)
-    contrib = upd & new.trustworthy
-    sw = jnp.sum(jnp.where(contrib, wk, 0.0))
-    num = jnp.sum(jnp.where(contrib, wk * yp_rf, 0.0))
-    yp = jnp.where(sw > 0, num / jnp.where(sw > 0, sw, 1.0), 0.0)
-    saturated = ok & (wk[-1] > 0.001) & (cfg.top_k < cfg.capacity)
+    nf, ni = lay.pack(new, fl.dtype)
+    contrib = (upd & new.trustworthy).reshape(O, A)
+    wc = jnp.where(contrib, wk, 0.0)
+    sw = jnp.sum(wc, 1)
+    ypc = jnp.where(contrib, yp_rf.reshape(O, A), 0.0)
+    yp = jnp.where(sw > 0, jnp.sum(wc * ypc, 1) / jnp.where(sw > 0, sw, 1.0), 0.0)
+    saturated = ok & (wk[:, -1] > 0.001) & (A < K)
 
-    # add (spec §3.3), else prune
+    # add (spec §3.3), else prune. The template and the pruning candidates are the post-update
+    # rows 0 and 1 of each output's active set; all reads happen before the writes below so that
+    # XLA updates the store in place.
+    w_max, w_sec = wk[:, 0], wk[:, 1]
+    g2 = g.reshape(O, A)
+    g_max, g_sec = g2[:, 0], g2[:, 1]
+    first2 = jax.tree_util.tree_map(lambda a: a.reshape((O, A) + a.shape[1:])[:, :2], new)
+    tmpl = jax.tree_util.tree_map(lambda a: a[:, 0], first2)
+    D_sec = first2.D[:, 1]
+    new_rf = jax.vmap(lambda t_, yy, wm: add_prune.template_or_init(cfg, params, t_, x, yy, wm))(
+        tmpl, y, w_max
+    )
     do_add = ok & (w_max <= params.w_gen)
-    new_rf = add_prune.template_or_init(cfg, params, rfs, x, y, w_max, i_max)
-    rfs, _, refused = add_prune.write_rf(rfs, new_rf, do_add)
+    free = ~view.active
+    has_free = jnp.any(free, axis=-1)
+    slot = jnp.argmax(free, axis=-1).astype(jnp.int32) + base[:, 0]
+    written = do_add & has_free
+    refused = do_add & ~has_free
+    rf_f, rf_i = lay.pack(new_rf, fl.dtype)
+    slot = jnp.where(written, slot, O * K)  # out of bounds: the write is dropped
     do_prune = ok & ~do_add & (w_sec > params.w_prune)
-    victim = add_prune.prune_index(cfg, rfs, i_max, i_sec)
-    rfs = rfs._replace(active=rfs.active.at[victim].set(rfs.active[victim] & ~do_prune))
-    return rfs, yp, refused, do_prune, saturated
+    victim = add_prune.prune_index(cfg, tmpl.D, D_sec, g_max, g_sec)
+    # victim is in the active set; its updated int row is in ``ni``
+    ni2 = ni.reshape(O, A, -1)
+    off = active_offset(cfg)
+    is_max = victim == g_max
+    vrow = jnp.where(is_max[:, None], ni2[:, 0], ni2[:, 1])
+    vrow = vrow.at[:, off].set(jnp.where(do_prune, 0, vrow[:, off]))
+    ni2 = ni2.at[:, 0].set(jnp.where((do_prune & is_max)[:, None], vrow, ni2[:, 0]))
+    ni2 = ni2.at[:, 1].set(jnp.where((do_prune & ~is_max)[:, None], vrow, ni2[:, 1]))
+    ni = ni2.reshape(O * A, -1)
+
+    # writes: the active set, then the new RFs (a new RF's slot is free, so when it lies in the
+    # active set its row there is unchanged and the later write wins)
+    flf, itf = put_rows(flf, g, nf), put_rows(itf, g, ni)
+    flf = flf.at[slot].set(rf_f, mode="drop", unique_indices=True)
+    itf = itf.at[slot].set(rf_i, mode="drop", unique_indices=True)
+    return flf, itf, yp, refused, do_prune, saturated
+
+
+def active_offset(cfg: LWPRConfig) -> int:
+    """Column of the ``active`` flag in the packed int rows."""
+    lay = layout(cfg)
+    f = lay.fields[0]  # RFState's first field is ``active``
+    assert f.kind == "i" and f.shape == ()
+    return f.offset
 
 
 def _check_xy(cfg: LWPRConfig, x: jax.Array, y: jax.Array) -> None:
@@ -84,12 +136,13 @@ def update_impl(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]
     ok = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
-    rfs, yp, refused, pruned, sat = jax.vmap(
-        lambda r, yy: update_output(cfg, p, r, xn, yy, ok)
-    )(state.rfs, yn)
+    fl, it, yp, refused, pruned, sat = update_store(
+        cfg, p, state.rf_float, state.rf_int, xn, yn, ok
+    )
     i32 = jnp.int32
     state = state._replace(
-        rfs=rfs,
+        rf_float=fl,
+        rf_int=it,
         n_data=state.n_data + ok.astype(i32),
         n_skipped=state.n_skipped + (~ok).astype(i32),
         n_refused=state.n_refused + refused.astype(i32),
@@ -103,9 +156,8 @@ def update_impl(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]
 def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax.Array]:
     """One LWPR update with the sample (x, y) (``lwpr_update``, spec §3).
 
-    Each output's RF set is updated independently (vmapped over outputs). A sample with a
-    non-finite entry in x or y is skipped and counted in ``n_skipped``; the state is otherwise
-    unchanged.
+    Each output's RF set is updated independently. A sample with a non-finite entry in x or y
+    is skipped and counted in ``n_skipped``; the state is otherwise unchanged.
 
     Args:
       state: the model.
@@ -186,9 +238,14 @@ def add_rf(
     rf = add_prune.make_rf(
         cfg, p, xn, p.init_M, p.init_D, p.init_alpha, b, min(2, cfg.n_in), slope=g, kappa=kappa
     )
-    rfs_d = jax.tree_util.tree_map(lambda a: a[output], state.rfs)
-    rfs_d, _, refused = add_prune.write_rf(rfs_d, rf, jnp.asarray(True))
-    rfs = jax.tree_util.tree_map(lambda a, b_: a.at[output].set(b_), state.rfs, rfs_d)
+    O, K = cfg.n_out, cfg.capacity
+    rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
+    do = jnp.arange(O) == output
+    flf, itf, _, refused = add_prune.write_new(
+        cfg, state.rf_float, state.rf_int, state.rfs.active, rfs, do
+    )
     return state._replace(
-        rfs=rfs, n_refused=state.n_refused.at[output].add(refused.astype(jnp.int32))
+        rf_float=flf,
+        rf_int=itf,
+        n_refused=state.n_refused + refused.astype(jnp.int32),
     )

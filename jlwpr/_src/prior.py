@@ -1,0 +1,205 @@
+"""Prior knowledge: receptive fields initialised from a known model (the paper's contribution).
+
+Sun de la Cruz, Kulić, Owen (2011), eq. 8 and Fig. 1: where a query x* has no RF with activation
+above w_gen, a new RF is created at x* whose local linear model is the first-order Taylor
+expansion of the prior f̂ there, ŷ(x) = f̂(x*) + ∂f̂/∂x(x*) (x − x*); elsewhere the standard LWPR
+prediction is used. The RF holds the Taylor model exactly (spec `lwpr.md` §9: one PLS direction
+along the gradient, statistics seeded with κ pseudo-samples) and its metric starts at init_D.
+
+Alternatively (``mode="residual"``) the prior is a mean function and LWPR learns the residual
+y − f̂(x); predictions are f̂(x) + LWPR(x).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import add_prune, kernels
+from .predict import _predict_one
+from .state import LWPRState, layout
+from .update import update_impl
+
+Prior = Callable[[jax.Array], jax.Array]
+MODES = ("taylor", "residual")
+JACOBIANS = {"jacfwd": jax.jacfwd, "jacrev": jax.jacrev}
+
+
+class PriorLearner(NamedTuple):
+    """LWPR with a prior, as pure functions over an `LWPRState` (cf. optax's transformations).
+
+    ``predict(state, x, cutoff=0.0) -> (y, state)``, ``update(state, x, y) -> (state, yp)`` and
+    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently.
+    """
+
+    predict: Callable[..., tuple[jax.Array, LWPRState]]
+    update: Callable[..., tuple[LWPRState, jax.Array]]
+    fit: Callable[..., tuple[LWPRState, jax.Array]]
+    prior: Prior | None
+    mode: str
+
+
+def max_activation(state: LWPRState, xn: jax.Array) -> jax.Array:
+    """w_max per output at the normalised input x̂ over all live RFs, (n_out,)."""
+    cfg = state.config
+    rfs = layout(cfg).unpack(
+        state.rf_float.reshape(cfg.n_out, cfg.capacity, -1),
+        state.rf_int.reshape(cfg.n_out, cfg.capacity, -1),
+    )
+    w = jax.vmap(lambda c, D, a: kernels.activations(c, D, a, xn, cfg.diag_only, cfg.kernel)[0])(
+        rfs.c, rfs.D, rfs.active
+    )
+    return jnp.max(w, axis=1)
+
+
+def _prior_value(prior: Prior, x: jax.Array, n_out: int) -> jax.Array:
+    y = jnp.asarray(prior(x))
+    if y.shape != (n_out,):
+        raise ValueError(f"the prior must map x ({x.shape[0]},) to y ({n_out},), got {y.shape}.")
+    return y.astype(x.dtype)
+
+
+def create_from_prior(
+    state: LWPRState,
+    x: jax.Array,
+    prior: Prior,
+    kappa: jax.Array | float,
+    jacobian: str = "jacfwd",
+    allow: jax.Array | bool = True,
+) -> LWPRState:
+    """Create, for every output whose w_max ≤ w_gen at x, an RF holding the prior's Taylor model.
+
+    Intercept b = f̂(x)/norm_out and slope g_j = ∂f̂/∂x_j(x) · norm_in_j / norm_out (spec §9), the
+    Jacobian computed by ``jax.jacfwd`` or ``jax.jacrev`` only when some output creates an RF.
+    The RF is trustworthy from birth (it predicts the prior's model, which needs no data); its
+    metric is init_D with learning rates init_alpha. A full output refuses and counts it.
+
+    Args:
+      state: the model; x: (n_in,) raw input; prior: x -> y, (n_in,) -> (n_out,).
+      kappa: pseudo-count of the prior's model (> 0): the RF's statistics are seeded as if κ
+        samples at weight 1 had produced it, so a real sample moves it by about 1/(κ + 1).
+      jacobian: ``"jacfwd"`` or ``"jacrev"`` (static).
+      allow: create only where this is true (e.g. the sample is finite).
+
+    Returns:
+      The new state.
+    """
+    cfg, p = state.config, state.params
+    xn = x / p.norm_in
+    do = (max_activation(state, xn) <= p.w_gen) & allow
+
+    def taylor(x):
+        value = _prior_value(prior, x, cfg.n_out)
+        return value, JACOBIANS[jacobian](lambda z: _prior_value(prior, z, cfg.n_out))(x)
+
+    def skip(x):
+        return jnp.zeros(cfg.n_out, x.dtype), jnp.zeros((cfg.n_out, cfg.n_in), x.dtype)
+
+    value, jac = jax.lax.cond(jnp.any(do), taylor, skip, x)
+    b = value / p.norm_out
+    g = jac * p.norm_in[None, :] / p.norm_out[:, None]
+    kappa = jnp.asarray(kappa, x.dtype)
+    rfs = jax.vmap(
+        lambda bb, gg: add_prune.make_rf(
+            cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg, kappa=kappa
+        )
+    )(b, g)
+    fl, it, _, refused = add_prune.write_new(
+        cfg, state.rf_float, state.rf_int, state.rfs.active, rfs, do
+    )
+    return state._replace(
+        rf_float=fl, rf_int=it, n_refused=state.n_refused + refused.astype(jnp.int32)
+    )
+
+
+def _as_input(state: LWPRState, x: Any) -> jax.Array:
+    cfg = state.config
+    x = jnp.asarray(x, state.params.w_gen.dtype)
+    if x.shape != (cfg.n_in,):
+        raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
+    return x
+
+
+def prior_learner(
+    prior: Prior | None,
+    *,
+    mode: str = "taylor",
+    kappa: jax.Array | float = 1.0,
+    jacobian: str = "jacfwd",
+) -> PriorLearner:
+    """LWPR that starts from a prior model f̂ (paper eq. 8, Fig. 1), or learns its residual.
+
+    ``mode="taylor"`` (the paper): ``predict`` creates, per output where no RF has w > w_gen,
+    an RF at x holding f̂'s first-order Taylor model, then predicts as LWPR (spec §4), returning
+    the new state. ``update`` creates such an RF for a training sample that would create one
+    (instead of the reference's ŷ/template rule), then updates as usual; unlike the reference,
+    the creating sample then also trains the new RF (at weight 1 against the prior's κ).
+
+    ``mode="residual"``: LWPR learns y − f̂(x) with the standard rules; ``predict`` returns
+    f̂(x) + LWPR(x) and leaves the state unchanged.
+
+    ``prior=None`` gives plain LWPR behind the same interface.
+
+    Args:
+      prior: a pure JAX function x -> y, (n_in,) -> (n_out,), or None.
+      mode: ``"taylor"`` or ``"residual"``.
+      kappa: the prior's strength in pseudo-samples (> 0; taylor mode). May be a traced value
+        when the learner is built inside a transformed function (e.g. under ``jax.vmap``).
+      jacobian: ``"jacfwd"`` (default) or ``"jacrev"`` for the Taylor slope.
+
+    Returns:
+      A :class:`PriorLearner` of jitted pure functions.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {tuple(JACOBIANS)}, got {jacobian!r}")
+    if prior is not None and not callable(prior):
+        raise ValueError("prior must be a callable x -> y or None")
+    if not isinstance(kappa, jax.core.Tracer):
+        k = jnp.asarray(kappa)
+        if k.ndim != 0 or not bool(jnp.isfinite(k)) or float(k) <= 0:
+            raise ValueError(f"kappa must be a positive finite scalar, got {kappa}")
+
+    def predict(state: LWPRState, x: Any, cutoff: Any = 0.0) -> tuple[jax.Array, LWPRState]:
+        x = _as_input(state, x)
+        if prior is not None and mode == "taylor":
+            state = create_from_prior(
+                state, x, prior, kappa, jacobian, allow=jnp.all(jnp.isfinite(x))
+            )
+        y = _predict_one(state, x, cutoff, False)[0]
+        if prior is not None and mode == "residual":
+            y = y + _prior_value(prior, x, state.config.n_out)
+        return y, state
+
+    def update(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]:
+        x = _as_input(state, x)
+        y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
+        if prior is None:
+            return update_impl(state, x, y)
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+        if mode == "taylor":
+            state = create_from_prior(state, x, prior, kappa, jacobian, allow=finite)
+            return update_impl(state, x, y)
+        mean = _prior_value(prior, jnp.where(finite, x, 0.0), state.config.n_out)
+        state, yp = update_impl(state, x, y - mean)
+        return state, yp + mean
+
+    def fit(state: LWPRState, X: Any, Y: Any) -> tuple[LWPRState, jax.Array]:
+        dt = state.params.w_gen.dtype
+        X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
+        if Y.ndim == 1:
+            Y = Y[:, None]
+        return jax.lax.scan(lambda s, xy: update(s, *xy), state, (X, Y))
+
+    return PriorLearner(
+        predict=jax.jit(predict),
+        update=jax.jit(update),
+        fit=jax.jit(fit),
+        prior=prior,
+        mode=mode,
+    )
+
