@@ -13,15 +13,16 @@ body coordinates through ``Tz(d_i) Tx(a_i) Rx(alpha_i)``:
 MuJoCo's compiler rejects inertias that break the triangle inequality (the Puma's links 1 and 3) and
 massless moving bodies, so the XML carries a valid placeholder inertial and `mj_model` patches the
 exact values into the compiled model (``body_mass, body_ipos, body_iquat, body_inertia``) and clears
-the compiler's stale ``body_sameframe`` shortcut flags; the runtime does not re-check them.
+the compiler's stale ``body_sameframe`` shortcut flags (``mj_setConst`` then recomputes them from
+the patched values); the runtime does not re-check the inertias.
 
 Joint-side viscous friction is joint ``damping = G^2 B``, rotor inertia is ``armature = G^2 Jm``;
 one ``<motor gear="1">`` per joint, unlimited, so ``ctrl`` is the joint torque. Asymmetric Coulomb
 friction cannot be expressed in MJCF (``frictionloss`` is symmetric and soft) and is left to the
 caller (see `dynamics.plant`). One static non-colliding geom on the world body (brax needs a
-geom), none on the links (their inertia is explicit), no contacts, no joint limits, Euler integrator with explicit
-damping (``eulerdamp`` disabled: MuJoCo's ``mj_step`` then is the same semi-implicit Euler as brax's
-generalized pipeline).
+geom), none on the links (their inertia is explicit), no contacts, no joint limits, Euler
+integrator with explicit damping (``eulerdamp`` disabled: MuJoCo's ``mj_step`` then is the same
+semi-implicit Euler as brax's generalized pipeline).
 """
 
 from __future__ import annotations
@@ -33,16 +34,19 @@ from dynamics.robot import Robot
 
 
 def _concrete(robot: Robot) -> dict[str, np.ndarray]:
-    """The robot's fields as float64 numpy arrays; raises ValueError for batched or traced robots."""
+    """The robot's fields as float64 numpy arrays; ValueError for batched or traced robots."""
     try:
         fields = {k: np.asarray(v, dtype=np.float64) for k, v in robot._asdict().items()}
     except Exception as err:  # jax TracerArrayConversionError and friends
         raise ValueError(
-            "the MJCF is built from concrete parameters: call it outside jit/vmap, on an unbatched robot."
+            "the MJCF is built from concrete parameters: call it outside jit/vmap, "
+            "on an unbatched robot."
         ) from err
     n = fields["a"].shape[-1]
     if fields["a"].ndim != 1:
-        raise ValueError(f"robot has batched parameters (shape {fields['a'].shape}); pass one robot.")
+        raise ValueError(
+            f"robot has batched parameters (shape {fields['a'].shape}); pass one robot."
+        )
     expected = {"r": (n, 3), "I": (n, 3, 3), "Tc": (n, 2), "qlim": (n, 2), "gravity": (3,)}
     for k, v in fields.items():
         shape = expected.get(k, (n,))
@@ -141,13 +145,15 @@ def mjcf_xml(robot: Robot, dt: float = 5e-4) -> str:
         lines.append(f'{indent}  <inertial pos="{_fmt(ipos[i])}" mass="1" diaginertia="1 1 1"/>')
         pos, rot = np.array([p["a"][i], 0.0, p["d"][i]]), _rx(p["alpha"][i])
         indent += "  "
-    for i in reversed(range(n)):
+    for _ in range(n):
         indent = indent[:-2]
         lines.append(f"{indent}</body>")
     lines.append("  </worldbody>")
     lines.append("  <actuator>")
     for i in range(n):
-        lines.append(f'    <motor name="tau{i + 1}" joint="q{i + 1}" gear="1" ctrllimited="false"/>')
+        lines.append(
+            f'    <motor name="tau{i + 1}" joint="q{i + 1}" gear="1" ctrllimited="false"/>'
+        )
     lines.append("  </actuator>")
     lines.append("</mujoco>")
     return "\n".join(lines) + "\n"
@@ -157,9 +163,10 @@ def mj_model(robot: Robot, dt: float = 5e-4) -> mujoco.MjModel:
     """The compiled MuJoCo model of `mjcf_xml` with the robot's exact inertials patched in.
 
     Patches ``body_mass, body_ipos, body_iquat, body_inertia`` from `link_inertials`, clears
-    ``body_sameframe`` (and ``body_simple``), whose compile-time shortcuts go stale after patching
-    (spec `puma560.md` section 2: 3.8 N m error otherwise), then recomputes the derived constants
-    with ``mj_setConst``.
+    ``body_sameframe`` (and ``body_simple``, ``dof_simplenum``), whose compile-time shortcuts go
+    stale after patching (spec `puma560.md` section 2: 3.8 N m error otherwise), then recomputes the
+    derived constants with ``mj_setConst`` (MuJoCo 4 re-derives ``body_sameframe`` there from the
+    patched frames, which is then correct).
 
     Args:
       robot: an unbatched, concrete `Robot` (nominal or perturbed, consistent or not).

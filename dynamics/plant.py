@@ -21,9 +21,9 @@ jit-able, ``lax.scan``-able and ``vmap``-able over states. Nothing is jitted her
 Integration error (measured, `docs/plant_notes.md`): RK4 is 4th order where the right-hand side is
 smooth; a step in which some qd_j changes sign integrates across the Coulomb jump and has a local
 error O(dt * |G|(Tc+ - Tc-) / M_jj * dt) instead of O(dt^5), so a trajectory with finitely many
-reversals has a global error O(dt) with a small constant; in sticking phases (|net torque| below the
-Coulomb level) both plants chatter about qd = 0 with amplitude ~ dt |G| Tc / M_jj (no stiction model,
-as in RTB). The brax plant is first order everywhere: error O(dt).
+reversals has a global error O(dt) with a small constant; in sticking phases (|net torque|
+below the Coulomb level) both plants chatter about qd = 0 with amplitude ~ dt |G| Tc / M_jj (no
+stiction model, as in RTB). The brax plant is first order everywhere: error O(dt).
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ def _check_robot(robot: Robot, dt: float, torque_limit) -> tuple[float, jax.Arra
         torque_limit = jnp.asarray(torque_limit, dtype=robot.a.dtype)
         if torque_limit.shape not in ((), (robot.n,)):
             raise ValueError(
-                f"torque_limit must be a scalar or have shape ({robot.n},), got {torque_limit.shape}."
+                f"torque_limit must be a scalar or have shape ({robot.n},), "
+                f"got {torque_limit.shape}."
             )
     return dt, torque_limit
 
@@ -96,7 +97,7 @@ def _saturate(tau: jax.Array, torque_limit: jax.Array | None) -> jax.Array:
 
 
 def coulomb(robot: Robot, qd: jax.Array) -> jax.Array:
-    """Joint-side Coulomb torque |G| Tc(sign qd): |G|Tc+ for qd > 0, |G|Tc- (< 0) for qd < 0, 0 at 0.
+    """Joint-side Coulomb torque |G| Tc(sign qd): |G|Tc+ (qd > 0), |G|Tc- < 0 (qd < 0), 0 at 0.
 
     The Coulomb part of `dynamics.friction` (the torque needed to overcome it), (n,).
     """
@@ -156,7 +157,7 @@ def _rk4_step(robot: Robot, dt, state: NativeState, tau: jax.Array) -> NativeSta
 
 
 def brax_system(robot: Robot, dt: float = 5e-4):
-    """The brax ``System`` of the robot: ``brax.io.mjcf.load_model(dynamics.mjcf.mj_model(robot, dt))``.
+    """The brax ``System``: ``brax.io.mjcf.load_model(dynamics.mjcf.mj_model(robot, dt))``.
 
     Exact inertials (patched MjModel), joint damping G^2 B, armature G^2 Jm, motors with gear 1,
     Euler integrator. brax's "not maintained" warning is silenced.

@@ -1,7 +1,8 @@
 """The MJCF model and the two plants against `dynamics` (spec `puma560.md` sections 2 and 4).
 
 Compiled objects are shared through module-scoped fixtures: one brax compile for the vmapped
-one-step rollout, one for the closed-loop comparison (dt and sys are traced, so halving dt reuses it).
+one-step rollout, one for the closed-loop comparison (dt and sys are traced, so halving dt reuses
+it).
 """
 
 import jax
@@ -103,8 +104,12 @@ def test_mjcf_placeholder_and_inertials(robot):
     xml = mjcf.mjcf_xml(robot, DT)
     assert 'integrator="Euler"' in xml and 'timestep="0.0005"' in xml
     model = mjcf.mj_model(robot, DT)
-    assert model.nu == model.nv == robot.n and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
-    np.testing.assert_allclose(model.dof_damping, dynamics.friction_coefficients(robot)[0], rtol=1e-15)
+    assert (
+        model.nu == model.nv == robot.n and model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    )
+    np.testing.assert_allclose(
+        model.dof_damping, dynamics.friction_coefficients(robot)[0], rtol=1e-15
+    )
     np.testing.assert_allclose(model.dof_armature, dynamics.armature(robot), rtol=1e-15)
     np.testing.assert_allclose(model.opt.gravity, robot.gravity)
     # The principal decomposition reproduces Rx(alpha) I Rx(alpha)^T, link 3's inconsistent one too.
@@ -277,7 +282,7 @@ def test_brax_and_native_closed_loop_agree_first_order(closed_loop):
     err2, _, _ = closed_loop(DT / 2)
     # Both loops stay bounded and track (sanity), and brax - native shrinks like dt (Euler).
     assert np.all(np.isfinite(np.asarray(ns1.q))) and np.all(np.isfinite(np.asarray(bs1.q)))
-    assert err1.max() < 2e-3, err1  # measured max over 1 s and joints: see docs/plant_notes.md
+    assert err1.max() < 1e-3, err1  # measured 4.1e-4 rad (max over 1 s and joints); 8.3e-4 at 2 dt
     ratio = err1.max() / err2.max()
     assert 1.6 < ratio < 2.5, (err1, err2)
 
