@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from . import metric as metric_lib
 from .params import LWPRConfig, LWPRParams
-from .state import RFState, layout
+from .state import RFState, RFStore, layout, put_rows
 
 
 def tree_where(pred: jax.Array, a: Any, b: Any) -> Any:
@@ -154,24 +154,9 @@ def make_rf(
     )
 
 
-def take_rows(a: jax.Array, idx: jax.Array) -> jax.Array:
-    """Rows ``a[idx]`` for in-bounds indices (a fast gather on CPU)."""
-    return a.at[idx].get(mode="promise_in_bounds", unique_indices=True)
-
-
-def put_rows(a: jax.Array, idx: jax.Array, b: jax.Array) -> jax.Array:
-    """``a.at[idx].set(b)`` for unique in-bounds indices (an in-place scatter on CPU)."""
-    return a.at[idx].set(b, mode="promise_in_bounds", unique_indices=True)
-
-
 def write_new(
-    cfg: LWPRConfig,
-    flf: jax.Array,
-    itf: jax.Array,
-    active: jax.Array,
-    rf: RFState,
-    do: jax.Array,
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    cfg: LWPRConfig, store: RFStore, active: jax.Array, rf: RFState, do: jax.Array
+) -> tuple[RFStore, jax.Array, jax.Array]:
     """Write one new RF per output into that output's first free slot, where ``do`` (spec §8).
 
     Cost O(n_out · size of one RF). When an output's capacity is full nothing is overwritten and
@@ -179,24 +164,22 @@ def write_new(
 
     Args:
       cfg: configuration.
-      flf, itf: packed float / int rows of all slots, flattened to (n_out · K_max, ·).
+      store: packed RFs (leading axis n_out · K_max).
       active: (n_out, K_max) live mask.
       rf: the new RFs, leading axis n_out.
       do: (n_out,) whether to create.
 
     Returns:
-      (flf', itf', written, refused), the flags of shape (n_out,).
+      (store', written, refused), the flags of shape (n_out,).
     """
-    lay = layout(cfg)
     free = ~active
     has_free = jnp.any(free, axis=-1)
-    slot = jnp.argmax(free, axis=-1).astype(jnp.int32)
     written = do & has_free
+    slot = jnp.argmax(free, axis=-1).astype(jnp.int32)
     g = slot + jnp.arange(cfg.n_out, dtype=jnp.int32) * cfg.capacity
-    nf, ni = lay.pack(rf, flf.dtype)
-    nf = jnp.where(written[:, None], nf, take_rows(flf, g))
-    ni = jnp.where(written[:, None], ni, take_rows(itf, g))
-    return put_rows(flf, g, nf), put_rows(itf, g, ni), written, do & ~has_free
+    g = jnp.where(written, g, cfg.n_out * cfg.capacity)  # out of bounds: dropped
+    rows = layout(cfg).pack(rf, store.f.dtype)
+    return put_rows(store, g, rows, drop=True), written, do & ~has_free
 
 
 def template_or_init(

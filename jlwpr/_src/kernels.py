@@ -59,7 +59,62 @@ def activations(
       (w, w', w'', dx) with shapes (K,), (K,), (K,), (K, N).
     """
     dx = x[None, :] - c
-    q = jax.vmap(lambda d, v: distance(d, v, diag_only))(D, dx)
+    if diag_only:
+        # an unrolled sum over the N columns: one elementwise loop fusion (a reduce here gets
+        # lowered to a slow library call on CPU)
+        t = D * dx * dx
+        q = t[:, 0]
+        for n in range(1, t.shape[1]):
+            q = q + t[:, n]
+    else:
+        q = jax.vmap(lambda d, v: distance(d, v, diag_only))(D, dx)
     w, dw, ddw = kernel(q, kind)
     zero = jnp.zeros_like(w)
     return jnp.where(active, w, zero), jnp.where(active, dw, zero), jnp.where(active, ddw, zero), dx
+
+
+def select_active(w: jax.Array, size: int, thresh: jax.Array | float) -> tuple[jax.Array, jax.Array]:
+    """A static-size active set of each row of activations, without sorting (spec §8).
+
+    For each row of ``w`` (shape (O, K)) returns ``size`` distinct slot indices: the most and the
+    second most active slot first, then the slots with w > ``thresh`` in index order, then
+    filler slots (w ≤ ``thresh``). If more than ``size`` slots exceed ``thresh``, the ones with
+    the highest indices are left out (the caller counts this as saturation).
+
+    Args:
+      w: (O, K) activations.
+      size: static number of slots A ≤ K.
+      thresh: activation threshold (0.001 in updates, the cutoff in predictions).
+
+    Returns:
+      (idx, n_above): (O, A) int32 indices and (O,) the number of slots with w > thresh.
+    """
+    O, K = w.shape
+    ar = jnp.arange(K, dtype=jnp.int32)
+    i_max = jnp.argmax(w, axis=1).astype(jnp.int32)
+    is_max = ar[None, :] == i_max[:, None]
+    i_sec = jnp.argmax(jnp.where(is_max, -jnp.inf, w), axis=1).astype(jnp.int32)
+    is_sec = ar[None, :] == i_sec[:, None]
+    top = is_max | is_sec
+    above = w > thresh
+    sel = above & ~top
+    rest = ~sel & ~top
+    n_sel = jnp.sum(sel, axis=1, dtype=jnp.int32)
+    pos = jnp.where(
+        is_max,
+        0,
+        jnp.where(
+            is_sec,
+            1,
+            jnp.where(
+                sel,
+                1 + jnp.cumsum(sel, axis=1, dtype=jnp.int32),
+                1 + n_sel[:, None] + jnp.cumsum(rest, axis=1, dtype=jnp.int32),
+            ),
+        ),
+    )
+    rows = jnp.broadcast_to(jnp.arange(O, dtype=jnp.int32)[:, None], (O, K))
+    idx = jnp.zeros((O, size), jnp.int32).at[rows, pos].set(
+        jnp.broadcast_to(ar, (O, K)), mode="drop", unique_indices=True
+    )
+    return idx, jnp.sum(above, axis=1, dtype=jnp.int32)

@@ -11,8 +11,7 @@ import jax.numpy as jnp
 from . import kernels
 from .params import LWPRConfig
 from .regression import project, used_directions
-from .add_prune import take_rows
-from .state import LWPRState, RFState, layout
+from .state import LWPRState, RFState, RFStore, layout, take_rows
 
 
 def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -32,7 +31,7 @@ def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tupl
 
 
 def predict_store(
-    cfg: LWPRConfig, fl: jax.Array, it: jax.Array, x: jax.Array, cutoff: jax.Array, dense: bool
+    cfg: LWPRConfig, store: RFStore, x: jax.Array, cutoff: jax.Array, dense: bool
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """All outputs' normalised prediction, confidence and w_max at normalised x̂ (spec §4).
 
@@ -45,7 +44,7 @@ def predict_store(
     """
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
-    view = lay.unpack(fl.reshape(O, K, -1), it.reshape(O, K, -1))
+    view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
     w, _, _, _ = jax.vmap(
         lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
     )(view.c, view.D, view.active)
@@ -55,7 +54,7 @@ def predict_store(
     else:
         wk, idx = jax.lax.top_k(w, A)
         g = (idx.astype(jnp.int32) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
-        sub = lay.unpack(take_rows(fl, g), take_rows(it, g))
+        sub = lay.unpack(take_rows(store, g))
         wk = wk.reshape(-1)
     yk, sig2 = jax.vmap(lambda rf, ww: rf_predict(cfg, rf, x, ww))(sub, wk)
     contrib = ((wk > cutoff) & sub.trustworthy).reshape(O, A)
@@ -78,7 +77,7 @@ def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool):
     dt = p.w_gen.dtype
     x = jnp.asarray(x, dt)
     xn = x / p.norm_in
-    yp, conf, w_max = predict_store(cfg, state.rf_float, state.rf_int, xn, cutoff, dense)
+    yp, conf, w_max = predict_store(cfg, state.store, xn, cutoff, dense)
     return yp * p.norm_out, conf * p.norm_out, w_max
 
 

@@ -45,10 +45,7 @@ class PriorLearner(NamedTuple):
 def max_activation(state: LWPRState, xn: jax.Array) -> jax.Array:
     """w_max per output at the normalised input x̂ over all live RFs, (n_out,)."""
     cfg = state.config
-    rfs = layout(cfg).unpack(
-        state.rf_float.reshape(cfg.n_out, cfg.capacity, -1),
-        state.rf_int.reshape(cfg.n_out, cfg.capacity, -1),
-    )
+    rfs = state.rfs
     w = jax.vmap(lambda c, D, a: kernels.activations(c, D, a, xn, cfg.diag_only, cfg.kernel)[0])(
         rfs.c, rfs.D, rfs.active
     )
@@ -107,12 +104,8 @@ def create_from_prior(
             cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg, kappa=kappa
         )
     )(b, g)
-    fl, it, _, refused = add_prune.write_new(
-        cfg, state.rf_float, state.rf_int, state.rfs.active, rfs, do
-    )
-    return state._replace(
-        rf_float=fl, rf_int=it, n_refused=state.n_refused + refused.astype(jnp.int32)
-    )
+    store, _, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
+    return state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32))
 
 
 def _as_input(state: LWPRState, x: Any) -> jax.Array:

@@ -50,51 +50,59 @@ class RFState(NamedTuple):
     r: jax.Array  #: (R,) memory terms of the metric gradient.
 
 
-class Field(NamedTuple):
-    """Where one RF leaf lives in the packed per-RF rows."""
+class RFStore(NamedTuple):
+    """Packed RF slots: one row per slot in each block, leading axis n_out·K_max (output-major).
 
-    kind: str  #: "f" (float block) or "i" (int32 block).
+    ``c`` and ``D`` are kept contiguous (the activations of all slots read only them); every
+    other float field is packed into ``f`` and every int/bool field into ``i``.
+    """
+
+    f: jax.Array  #: (n_out·K_max, F) packed float fields.
+    i: jax.Array  #: (n_out·K_max, F_i) packed int32 fields (bools as 0/1).
+    c: jax.Array  #: (n_out·K_max, N) centres.
+    D: jax.Array  #: (n_out·K_max, N) or (n_out·K_max, N·N) distance metrics.
+
+
+class Field(NamedTuple):
+    """Where one RF leaf lives in the packed rows."""
+
+    block: str  #: "f", "i", "c" or "D".
     offset: int
     shape: tuple[int, ...]
-    dtype: str  #: original dtype name ("bool", "int32", or "float").
+    dtype: str  #: original dtype name ("bool", "int32", ... or "float").
 
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Static packing of one RF into a float row and an int32 row (for one gather per block)."""
+    """Static packing of one RF into the rows of an :class:`RFStore`."""
 
     treedef: Any
     fields: tuple[Field, ...]
-    n_float: int
-    n_int: int
 
-    def unpack(self, fl: jax.Array, it: jax.Array) -> RFState:
-        """RFState with the leading axes of ``fl[..., :]`` (views; free inside a fusion)."""
-        lead = fl.shape[:-1]
+    def unpack(self, store: RFStore) -> RFState:
+        """RFState with the leading axes of the store's rows (views; free inside a fusion)."""
+        lead = store.f.shape[:-1]
         out = []
         for f in self.fields:
             size = math.prod(f.shape)
-            src = fl if f.kind == "f" else it
+            src = getattr(store, f.block)
             a = src[..., f.offset : f.offset + size].reshape(lead + f.shape)
             if f.dtype == "bool":
                 a = a != 0
-            elif f.kind == "i":
+            elif f.block == "i":
                 a = a.astype(f.dtype)
             out.append(a)
         return jax.tree_util.tree_unflatten(self.treedef, out)
 
-    def pack(self, rfs: RFState, dtype: Any) -> tuple[jax.Array, jax.Array]:
-        """Inverse of :meth:`unpack`: (float rows, int32 rows) with the leading axes of ``rfs.c``."""
+    def pack(self, rfs: RFState, dtype: Any) -> RFStore:
+        """Inverse of :meth:`unpack`, with the leading axes of ``rfs.c``."""
         leaves = jax.tree_util.tree_leaves(rfs)
         lead = jnp.shape(rfs.c)[:-1]
-        fs, is_ = [], []
+        parts: dict[str, list[jax.Array]] = {"f": [], "i": [], "c": [], "D": []}
         for f, a in zip(self.fields, leaves, strict=True):
             a = jnp.broadcast_to(a, lead + f.shape).reshape(lead + (-1,))
-            if f.kind == "f":
-                fs.append(a.astype(dtype))
-            else:
-                is_.append(a.astype(jnp.int32))
-        return jnp.concatenate(fs, -1), jnp.concatenate(is_, -1)
+            parts[f.block].append(a.astype(jnp.int32 if f.block == "i" else dtype))
+        return RFStore(**{k: jnp.concatenate(v, -1) for k, v in parts.items()})
 
 
 @functools.lru_cache(maxsize=None)
@@ -103,30 +111,49 @@ def layout(cfg: LWPRConfig) -> Layout:
     params = make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, dtype=jnp.float32)
     one = jax.eval_shape(lambda: _single_empty_rf(cfg, params, jnp.float32))
     leaves, treedef = jax.tree_util.tree_flatten(one)
-    fields, nf, ni = [], 0, 0
-    for a in leaves:
+    names = RFState._fields
+    fields, off = [], {"f": 0, "i": 0, "c": 0, "D": 0}
+    for k, a in enumerate(leaves):
         size = math.prod(a.shape)
-        if jnp.issubdtype(a.dtype, jnp.floating):
-            fields.append(Field("f", nf, tuple(a.shape), "float"))
-            nf += size
+        name = names[k] if k < names.index("opt") else None
+        if name in ("c", "D"):
+            block, dt = name, "float"
+        elif jnp.issubdtype(a.dtype, jnp.floating):
+            block, dt = "f", "float"
         else:
-            fields.append(Field("i", ni, tuple(a.shape), str(a.dtype)))
-            ni += size
-    return Layout(treedef=treedef, fields=tuple(fields), n_float=nf, n_int=ni)
+            block, dt = "i", str(a.dtype)
+        fields.append(Field(block, off[block], tuple(a.shape), dt))
+        off[block] += size
+    return Layout(treedef=treedef, fields=tuple(fields))
+
+
+def take_rows(store: Any, idx: jax.Array) -> Any:
+    """Rows ``idx`` (in bounds) of every block of a store (fast gathers on CPU)."""
+    return jax.tree_util.tree_map(
+        lambda a: a.at[idx].get(mode="promise_in_bounds", unique_indices=True), store
+    )
+
+
+def put_rows(store: Any, idx: jax.Array, rows: Any, *, drop: bool = False) -> Any:
+    """Write rows at unique indices ``idx`` (in-place scatters); with ``drop`` out-of-bounds
+    indices are ignored."""
+    mode = "drop" if drop else "promise_in_bounds"
+    return jax.tree_util.tree_map(
+        lambda a, b: a.at[idx].set(b, mode=mode, unique_indices=True), store, rows
+    )
 
 
 class LWPRState(NamedTuple):
     """A whole LWPR model: RFs, hyperparameters, counters and the static config.
 
-    The RFs are stored packed, one float row and one int32 row per slot (``rf_float``,
-    ``rf_int``, leading axis n_out·K_max), so that the active set is one gather and one
-    scatter; ``state.rfs`` unpacks them into an :class:`RFState` and ``state.with_rfs(rfs)``
-    packs an edited one back. ``config`` is a static pytree node (no leaves), so ``jit`` caches
-    on it and ``vmap`` over a state with batched ``params`` needs a single compilation.
+    The RFs are stored packed in an :class:`RFStore` (one row per slot and block), so that the
+    active set is one gather and one scatter per block; ``state.rfs`` unpacks them into an
+    :class:`RFState` with leading axes (n_out, K_max) and ``state.with_rfs(rfs)`` packs an
+    edited one back. ``config`` is a static pytree node (no leaves), so ``jit`` caches on it and
+    ``vmap`` over a state with batched ``params`` needs a single compilation.
     """
 
-    rf_float: jax.Array  #: (n_out·K_max, F) packed float fields of the RFs (output-major).
-    rf_int: jax.Array  #: (n_out·K_max, F_i) packed int/bool fields of the RFs.
+    store: RFStore  #: packed RFs, leading axis n_out·K_max (output-major).
     params: LWPRParams  #: numeric hyperparameters (array leaves).
     n_data: jax.Array  #: () int32, accepted samples.
     n_skipped: jax.Array  #: () int32, samples skipped because x or y was not finite.
@@ -139,16 +166,15 @@ class LWPRState(NamedTuple):
     def rfs(self) -> RFState:
         """The RFs as an :class:`RFState` with leading axes (..., n_out, K_max)."""
         c = self.config
-        fl, it = self.rf_float, self.rf_int
-        shape = fl.shape[:-2] + (c.n_out, c.capacity)
-        return layout(c).unpack(fl.reshape(shape + fl.shape[-1:]), it.reshape(shape + it.shape[-1:]))
+        st = self.store
+        shape = st.f.shape[:-2] + (c.n_out, c.capacity)
+        return layout(c).unpack(jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[-1:]), st))
 
     def with_rfs(self, rfs: RFState) -> LWPRState:
         """A copy of the state holding ``rfs`` (an edited ``state.rfs``)."""
-        fl, it = layout(self.config).pack(rfs, self.rf_float.dtype)
-        lead = fl.shape[:-3]
+        st = layout(self.config).pack(rfs, self.store.f.dtype)
         return self._replace(
-            rf_float=fl.reshape(lead + (-1, fl.shape[-1])), rf_int=it.reshape(lead + (-1, it.shape[-1]))
+            store=jax.tree_util.tree_map(lambda a: a.reshape(a.shape[:-3] + (-1, a.shape[-1])), st)
         )
 
 
@@ -188,14 +214,12 @@ def _single_empty_rf(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFState
     )
 
 
-def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> tuple[jax.Array, jax.Array]:
-    """Packed all-empty RF slots: (n_out·K_max, F) floats and (n_out·K_max, F_i) ints."""
-    lay = layout(cfg)
-    fl, it = lay.pack(_single_empty_rf(cfg, params, dtype), dtype)
-    shape = (cfg.n_out * cfg.capacity,)
-    return (
-        jnp.broadcast_to(fl, shape + fl.shape[-1:]) + jnp.zeros((), dtype),
-        jnp.broadcast_to(it, shape + it.shape[-1:]) + jnp.zeros((), jnp.int32),
+def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFStore:
+    """Packed all-empty RF slots, leading axis n_out·K_max."""
+    one = layout(cfg).pack(_single_empty_rf(cfg, params, dtype), dtype)
+    n = cfg.n_out * cfg.capacity
+    return jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (n,) + a.shape[-1:]) + jnp.zeros((), a.dtype), one
     )
 
 
@@ -264,10 +288,8 @@ def init(
     dt = jnp.result_type(params.w_gen)
     zi = jnp.zeros((), jnp.int32)
     zo = jnp.zeros((n_out,), jnp.int32)
-    fl, it = empty_store(cfg, params, dt)
     return LWPRState(
-        rf_float=fl,
-        rf_int=it,
+        store=empty_store(cfg, params, dt),
         params=params,
         n_data=zi,
         n_skipped=zi,

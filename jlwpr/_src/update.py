@@ -9,21 +9,19 @@ import jax
 import jax.numpy as jnp
 
 from . import add_prune, kernels
-from .add_prune import put_rows, take_rows
 from .params import LWPRConfig, LWPRParams
 from .regression import update_rf
-from .state import LWPRState, layout
+from .state import LWPRState, RFStore, layout, put_rows, take_rows
 
 
 def update_store(
     cfg: LWPRConfig,
     params: LWPRParams,
-    fl: jax.Array,
-    it: jax.Array,
+    store: RFStore,
     x: jax.Array,
     y: jax.Array,
     ok: jax.Array,
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+) -> tuple[RFStore, jax.Array, jax.Array, jax.Array, jax.Array]:
     """All outputs' step ``lwpr_aux_update_one`` on the packed RF store (spec §3.1–§3.4).
 
     Per output: activations of all K_max slots (O(K·N) with a diagonal metric), then a static
@@ -34,24 +32,24 @@ def update_store(
 
     Args:
       cfg, params: configuration and hyperparameters.
-      fl, it: (n_out·K, F) and (n_out·K, F_i) packed RFs (output-major).
+      store: packed RFs, leading axis n_out·K (output-major).
       x: (N,) normalised input; y: (n_out,) normalised targets ŷ; ok: accept the sample.
 
     Returns:
-      (fl', it', ŷ_p, refused, pruned, saturated): the new store, the (n_out,) a-posteriori
+      (store', ŷ_p, refused, pruned, saturated): the new store, the (n_out,) a-posteriori
       predictions (normalised) and three (n_out,) flags for the counters.
     """
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
-    view = lay.unpack(fl.reshape(O, K, -1), it.reshape(O, K, -1))
+    view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
     w, dw, ddw, _ = jax.vmap(
         lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
     )(view.c, view.D, view.active)
-    wk, idx = jax.lax.top_k(w, A)  # (O, A)
+    idx, n_above = kernels.select_active(w, A, 0.001)  # (O, A); max and 2nd max first
+    wk = jnp.take_along_axis(w, idx, 1)
     base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
     g = (idx.astype(jnp.int32) + base).reshape(-1)
-    flf, itf = fl, it
-    sub = lay.unpack(take_rows(flf, g), take_rows(itf, g))
+    sub = lay.unpack(take_rows(store, g))
     wf = wk.reshape(-1)
     dwf = jnp.take_along_axis(dw, idx, 1).reshape(-1)
     ddwf = jnp.take_along_axis(ddw, idx, 1).reshape(-1)
@@ -61,13 +59,13 @@ def update_store(
     )
     upd = ok & (wf > 0.001)
     new = add_prune.tree_where(upd, new, sub)
-    nf, ni = lay.pack(new, fl.dtype)
+    rows = lay.pack(new, store.f.dtype)
     contrib = (upd & new.trustworthy).reshape(O, A)
     wc = jnp.where(contrib, wk, 0.0)
     sw = jnp.sum(wc, 1)
     ypc = jnp.where(contrib, yp_rf.reshape(O, A), 0.0)
     yp = jnp.where(sw > 0, jnp.sum(wc * ypc, 1) / jnp.where(sw > 0, sw, 1.0), 0.0)
-    saturated = ok & (wk[:, -1] > 0.001) & (A < K)
+    saturated = ok & (n_above > A)
 
     # add (spec §3.3), else prune. The template and the pruning candidates are the post-update
     # rows 0 and 1 of each output's active set; all reads happen before the writes below so that
@@ -87,33 +85,32 @@ def update_store(
     slot = jnp.argmax(free, axis=-1).astype(jnp.int32) + base[:, 0]
     written = do_add & has_free
     refused = do_add & ~has_free
-    rf_f, rf_i = lay.pack(new_rf, fl.dtype)
+    new_rows = lay.pack(new_rf, store.f.dtype)
     slot = jnp.where(written, slot, O * K)  # out of bounds: the write is dropped
     do_prune = ok & ~do_add & (w_sec > params.w_prune)
     victim = add_prune.prune_index(cfg, tmpl.D, D_sec, g_max, g_sec)
-    # victim is in the active set; its updated int row is in ``ni``
-    ni2 = ni.reshape(O, A, -1)
+    # victim is in the active set; its updated int row is in ``rows.i``
+    ni2 = rows.i.reshape(O, A, -1)
     off = active_offset(cfg)
     is_max = victim == g_max
     vrow = jnp.where(is_max[:, None], ni2[:, 0], ni2[:, 1])
     vrow = vrow.at[:, off].set(jnp.where(do_prune, 0, vrow[:, off]))
     ni2 = ni2.at[:, 0].set(jnp.where((do_prune & is_max)[:, None], vrow, ni2[:, 0]))
     ni2 = ni2.at[:, 1].set(jnp.where((do_prune & ~is_max)[:, None], vrow, ni2[:, 1]))
-    ni = ni2.reshape(O * A, -1)
+    rows = rows._replace(i=ni2.reshape(O * A, -1))
 
     # writes: the active set, then the new RFs (a new RF's slot is free, so when it lies in the
     # active set its row there is unchanged and the later write wins)
-    flf, itf = put_rows(flf, g, nf), put_rows(itf, g, ni)
-    flf = flf.at[slot].set(rf_f, mode="drop", unique_indices=True)
-    itf = itf.at[slot].set(rf_i, mode="drop", unique_indices=True)
-    return flf, itf, yp, refused, do_prune, saturated
+    store = put_rows(store, g, rows)
+    store = put_rows(store, slot, new_rows, drop=True)
+    return store, yp, refused, do_prune, saturated
 
 
 def active_offset(cfg: LWPRConfig) -> int:
     """Column of the ``active`` flag in the packed int rows."""
     lay = layout(cfg)
     f = lay.fields[0]  # RFState's first field is ``active``
-    assert f.kind == "i" and f.shape == ()
+    assert f.block == "i" and f.shape == ()
     return f.offset
 
 
@@ -136,13 +133,10 @@ def update_impl(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]
     ok = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
-    fl, it, yp, refused, pruned, sat = update_store(
-        cfg, p, state.rf_float, state.rf_int, xn, yn, ok
-    )
+    store, yp, refused, pruned, sat = update_store(cfg, p, state.store, xn, yn, ok)
     i32 = jnp.int32
     state = state._replace(
-        rf_float=fl,
-        rf_int=it,
+        store=store,
         n_data=state.n_data + ok.astype(i32),
         n_skipped=state.n_skipped + (~ok).astype(i32),
         n_refused=state.n_refused + refused.astype(i32),
@@ -241,11 +235,8 @@ def add_rf(
     O, K = cfg.n_out, cfg.capacity
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
     do = jnp.arange(O) == output
-    flf, itf, _, refused = add_prune.write_new(
-        cfg, state.rf_float, state.rf_int, state.rfs.active, rfs, do
-    )
+    store, _, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
     return state._replace(
-        rf_float=flf,
-        rf_int=itf,
+        store=store,
         n_refused=state.n_refused + refused.astype(jnp.int32),
     )
