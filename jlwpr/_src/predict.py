@@ -30,32 +30,10 @@ def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tupl
     return yk, sigma2
 
 
-def predict_store(
-    cfg: LWPRConfig, store: RFStore, x: jax.Array, cutoff: jax.Array, dense: bool
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """All outputs' normalised prediction, confidence and w_max at normalised x̂ (spec §4).
-
-    RFs with w > cutoff that are trustworthy contribute ŷ = Σ w_k ŷ_k / Σ w_k (0 if none);
-    conf = sqrt(|Σ w σ² + Σ w ŷ_k² − (Σ w ŷ_k)²/Σ w|) / Σ w (1e20 if none).
-    Unless ``dense``, only the ``cfg.top_k`` most active RFs of each output are visited.
-
-    Returns:
-      (ŷ, conf, w_max), each (n_out,).
-    """
-    lay = layout(cfg)
-    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
-    view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
-    w, _, _, _ = jax.vmap(
-        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
-    )(view.c, view.D, view.active)
-    if dense:
-        wk, sub = w.reshape(-1), jax.tree_util.tree_map(lambda a: a.reshape((O * K,) + a.shape[2:]), view)
-        A = K
-    else:
-        wk, idx = jax.lax.top_k(w, A)
-        g = (idx.astype(jnp.int32) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
-        sub = lay.unpack(take_rows(store, g))
-        wk = wk.reshape(-1)
+def _combine(
+    cfg: LWPRConfig, sub: RFState, wk: jax.Array, x: jax.Array, cutoff: jax.Array, O: int, A: int
+) -> tuple[jax.Array, jax.Array]:
+    """Weighted prediction and confidence of the (O·A) candidate RFs ``sub`` (spec §4)."""
     yk, sig2 = jax.vmap(lambda rf, ww: rf_predict(cfg, rf, x, ww))(sub, wk)
     contrib = ((wk > cutoff) & sub.trustworthy).reshape(O, A)
     wk, yk, sig2 = wk.reshape(O, A), yk.reshape(O, A), sig2.reshape(O, A)
@@ -69,6 +47,45 @@ def predict_store(
     sig2 = jnp.where(contrib, sig2, 0.0)
     var = jnp.abs(jnp.sum(wc * sig2, 1) + jnp.sum(wc * yk * yk, 1) - swy * swy / sw_safe)
     conf = jnp.where(has, jnp.sqrt(var) / sw_safe, 1e20)
+    return yp, conf
+
+
+def predict_store(
+    cfg: LWPRConfig, store: RFStore, x: jax.Array, cutoff: jax.Array, dense: bool
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """All outputs' normalised prediction, confidence and w_max at normalised x̂ (spec §4).
+
+    RFs with w > cutoff that are trustworthy contribute ŷ = Σ w_k ŷ_k / Σ w_k (0 if none);
+    conf = sqrt(|Σ w σ² + Σ w ŷ_k² − (Σ w ŷ_k)²/Σ w|) / Σ w (1e20 if none).
+    Unless ``dense``, only an active set of ``cfg.top_k`` RFs per output is visited; when more
+    RFs than that have w > cutoff, the prediction falls back to visiting all of them (exact
+    either way).
+
+    Returns:
+      (ŷ, conf, w_max), each (n_out,).
+    """
+    lay = layout(cfg)
+    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
+    view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
+    w, _, _, _ = jax.vmap(
+        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
+    )(view.c, view.D, view.active)
+
+    def all_rfs(_: Any) -> tuple[jax.Array, jax.Array]:
+        flat = jax.tree_util.tree_map(lambda a: a.reshape((O * K,) + a.shape[2:]), view)
+        return _combine(cfg, flat, w.reshape(-1), x, cutoff, O, K)
+
+    if dense or A >= K:
+        yp, conf = all_rfs(None)
+        return yp, conf, jnp.max(w, 1)
+    idx, n_above = kernels.select_active(w, A, cutoff)
+
+    def active_set(_: Any) -> tuple[jax.Array, jax.Array]:
+        g = (idx + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
+        sub = lay.unpack(take_rows(store, g))
+        return _combine(cfg, sub, jnp.take_along_axis(w, idx, 1).reshape(-1), x, cutoff, O, A)
+
+    yp, conf = jax.lax.cond(jnp.any(n_above > A), all_rfs, active_set, None)
     return yp, conf, jnp.max(w, 1)
 
 
@@ -98,7 +115,8 @@ def predict(
       x: (n_in,) or (B, n_in) raw inputs (a batch is vmapped).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
       conf: also return the confidence bounds (spec §4).
-      dense: visit all K_max RFs instead of the ``active_size`` most active ones.
+      dense: always visit all K_max RFs (otherwise an active set of ``active_size`` RFs,
+        with an automatic fallback to all RFs when more than that have w > cutoff).
       return_max_w: also return w_max per output.
 
     Returns:
