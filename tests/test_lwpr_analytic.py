@@ -26,7 +26,9 @@ def test_linear_1d_learned_exactly_by_one_rf():
     s, _ = jlwpr.fit(s, X, Y)
     assert int(jlwpr.num_rfs(s)[0]) == 1
     Xt = np.linspace(-1, 1, 101)[:, None]
-    np.testing.assert_allclose(np.asarray(jlwpr.predict(s, Xt))[:, 0], 1.7 * Xt[:, 0] - 0.4, atol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(jlwpr.predict(s, Xt))[:, 0], 1.7 * Xt[:, 0] - 0.4, atol=1e-10
+    )
     _, J = jlwpr.predict_jacobian(s, Xt[3])
     np.testing.assert_allclose(J, [[1.7]], atol=1e-10)
 
@@ -187,8 +189,16 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
     """Autodiff Jacobian = spec §4 formula (independent NumPy code) = central differences."""
     X, Y = cross_data("B", 1)
     s = jlwpr.init(
-        2, 1, capacity=128, init_D=50.0, init_alpha=250.0, w_gen=0.2, diag_only=diag,
-        norm_in=[2.0, 0.5], norm_out=3.0, dtype=F64,
+        2,
+        1,
+        capacity=128,
+        init_D=50.0,
+        init_alpha=250.0,
+        w_gen=0.2,
+        diag_only=diag,
+        norm_in=[2.0, 0.5],
+        norm_out=3.0,
+        dtype=F64,
     )
     X = X * np.array([2.0, 0.5])
     s, _ = jlwpr.fit(s, X[:8000], 3.0 * Y[:8000])
@@ -200,7 +210,10 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
         np.testing.assert_allclose(np.asarray(J[0]), J_ref, rtol=1e-8, atol=1e-10)
         h = 1e-6
         fd = [
-            (jlwpr.predict(s, x + h * e, dense=True)[0] - jlwpr.predict(s, x - h * e, dense=True)[0])
+            (
+                jlwpr.predict(s, x + h * e, dense=True)[0]
+                - jlwpr.predict(s, x - h * e, dense=True)[0]
+            )
             / (2 * h)
             for e in np.eye(2)
         ]
@@ -217,7 +230,13 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
     rng = np.random.default_rng(6)
     norm_in = rng.uniform(0.5, 2.0, n_in)
     s = jlwpr.init(
-        n_in, 2, capacity=8, init_D=0.5, diag_only=diag, norm_in=norm_in, norm_out=[2.0, 0.7],
+        n_in,
+        2,
+        capacity=8,
+        init_D=0.5,
+        diag_only=diag,
+        norm_in=norm_in,
+        norm_out=[2.0, 0.7],
         dtype=F64,
     )
     c = rng.uniform(-1, 1, n_in)

@@ -274,7 +274,9 @@ def _long_run(T: int):
         assert np.all(np.isfinite(np.asarray(yp)))
         counts.append(int(jlwpr.num_rfs(s)[0]))
     leaves = jax.tree_util.tree_leaves(s.rfs)
-    assert all(np.all(np.isfinite(np.asarray(a))) for a in leaves if jnp.issubdtype(a.dtype, jnp.floating))
+    assert all(
+        np.all(np.isfinite(np.asarray(a))) for a in leaves if jnp.issubdtype(a.dtype, jnp.floating)
+    )
     assert int(s.n_refused[0]) == 0 and counts[-1] < 200
     if len(counts) > 4:
         assert counts[-1] <= counts[len(counts) // 2] + 10  # the count saturates

@@ -14,7 +14,10 @@ def test_lwpr_basics_notebook_executes():
     path = os.path.join(ROOT, "notebooks", "lwpr_basics.ipynb")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
-        nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.path.dirname(path)}}
+        nb,
+        timeout=300,
+        kernel_name="python3",
+        resources={"metadata": {"path": os.path.dirname(path)}},
     )
     client.execute()
     outputs = "".join(

@@ -72,7 +72,9 @@ def test_onedim_parity():
     errs, counts, ratios = [], [], []
     for seed in range(3):
         X, Y = onedim_data(seed)
-        s = jlwpr.init(1, 1, init_D=20.0, penalty=1e-4, init_alpha=40.0, capacity=64, active_size=16)
+        s = jlwpr.init(
+            1, 1, init_D=20.0, penalty=1e-4, init_alpha=40.0, capacity=64, active_size=16
+        )
         s, _ = jlwpr.fit(s, X, Y)
         p, c = jlwpr.predict(s, xt[:, None], conf=True, cutoff=0.0)
         errs.append(nmse(yt, np.asarray(p)[:, 0]))

@@ -31,14 +31,20 @@ def cross_grid() -> tuple[np.ndarray, np.ndarray]:
 
 CONFIGS = {
     # matlab/test_lwpr_2D.m
-    "A": dict(init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=True, meta_rate=250.0),
+    "A": dict(
+        init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=True, meta_rate=250.0
+    ),
     # example_c/cross.c
     "B": dict(init_D=50.0, init_alpha=250.0, w_gen=0.2),
 }
 CONFIGS["C"] = CONFIGS["A"]
 
 # spec §7: (nMSE mean, sd, #RF mean, sd)
-REFERENCE = {"A": (0.037, 0.008, 39.6, 2.9), "B": (0.023, 0.002, 56.0, 2.8), "C": (0.020, 0.003, 50.4, 1.9)}
+REFERENCE = {
+    "A": (0.037, 0.008, 39.6, 2.9),
+    "B": (0.023, 0.002, 56.0, 2.8),
+    "C": (0.020, 0.003, 50.4, 1.9),
+}
 
 
 def cross_data(config: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +63,9 @@ def cross_data(config: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 def fit_seeds(config: str, seeds, dtype=jnp.float64, capacity: int = 128, **extra):
     """Fit one learner per seed, vmapped over the seeds; returns the stacked final states."""
-    s0 = jlwpr.init(2, 1, capacity=capacity, active_size=32, dtype=dtype, **{**CONFIGS[config], **extra})
+    s0 = jlwpr.init(
+        2, 1, capacity=capacity, active_size=32, dtype=dtype, **{**CONFIGS[config], **extra}
+    )
     data = [cross_data(config, sd) for sd in seeds]
     X = jnp.asarray(np.stack([d[0] for d in data]), dtype)
     Y = jnp.asarray(np.stack([d[1] for d in data]), dtype)

@@ -22,7 +22,9 @@ def tree_where(pred: jax.Array, a: Any, b: Any) -> Any:
     return jax.tree_util.tree_map(f, a, b)
 
 
-def new_opt_state(cfg: LWPRConfig, params: LWPRParams, M: jax.Array, alpha: jax.Array | None) -> Any:
+def new_opt_state(
+    cfg: LWPRConfig, params: LWPRParams, M: jax.Array, alpha: jax.Array | None
+) -> Any:
     """Metric optimizer state of a new RF: b = log(α + 1e-10), h = 0 (reference rule), else init."""
     tx = metric_lib.metric_optimizer_for(cfg, params)
     st = tx.init(M)

@@ -72,7 +72,7 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
     out = []
     for t, a in zip(t_leaves, leaves, strict=True):
         t_shape = np.shape(t)
-        if a.shape[a.ndim - len(t_shape):] != t_shape or a.dtype != np.asarray(t).dtype:
+        if a.shape[a.ndim - len(t_shape) :] != t_shape or a.dtype != np.asarray(t).dtype:
             raise ValueError(f"leaf shape/dtype mismatch: {a.shape} {a.dtype} vs {t_shape}")
         out.append(jnp.asarray(a))
     return jax.tree_util.tree_unflatten(treedef, out)

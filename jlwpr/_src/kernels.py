@@ -73,7 +73,9 @@ def activations(
     return jnp.where(active, w, zero), jnp.where(active, dw, zero), jnp.where(active, ddw, zero), dx
 
 
-def select_active(w: jax.Array, size: int, thresh: jax.Array | float) -> tuple[jax.Array, jax.Array]:
+def select_active(
+    w: jax.Array, size: int, thresh: jax.Array | float
+) -> tuple[jax.Array, jax.Array]:
     """A static-size active set of each row of activations, without sorting (spec §8).
 
     For each row of ``w`` (shape (O, K)) returns ``size`` distinct slot indices: the most and the
@@ -114,7 +116,9 @@ def select_active(w: jax.Array, size: int, thresh: jax.Array | float) -> tuple[j
         ),
     )
     rows = jnp.broadcast_to(jnp.arange(O, dtype=jnp.int32)[:, None], (O, K))
-    idx = jnp.zeros((O, size), jnp.int32).at[rows, pos].set(
-        jnp.broadcast_to(ar, (O, K)), mode="drop", unique_indices=True
+    idx = (
+        jnp.zeros((O, size), jnp.int32)
+        .at[rows, pos]
+        .set(jnp.broadcast_to(ar, (O, K)), mode="drop", unique_indices=True)
     )
     return idx, jnp.sum(above, axis=1, dtype=jnp.int32)

@@ -124,7 +124,9 @@ def reference_metric_optimizer(
 def metric_optimizer_for(cfg: Any, params: Any) -> optax.GradientTransformationExtraArgs:
     """The metric optimizer of a model: the reference chain or the user's ``metric_optimizer``."""
     if cfg.metric_optimizer is None:
-        return reference_metric_optimizer(params.init_alpha, meta=cfg.meta, meta_rate=params.meta_rate)
+        return reference_metric_optimizer(
+            params.init_alpha, meta=cfg.meta, meta_rate=params.meta_rate
+        )
     return optax.with_extra_args_support(cfg.metric_optimizer(params))
 
 

@@ -257,7 +257,7 @@ def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
     for name, leaf in params._asdict().items():
         shape = tuple(jnp.shape(leaf))
         tail = want.get(name, ())
-        if len(tail) and shape[len(shape) - len(tail):] != tail:
+        if len(tail) and shape[len(shape) - len(tail) :] != tail:
             raise ValueError(f"params.{name} has shape {shape}; expected (..., {tail})")
     leaves = jax.tree_util.tree_leaves(params)
     if any(_is_tracer(x) for x in leaves):

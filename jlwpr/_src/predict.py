@@ -14,7 +14,9 @@ from .regression import project, used_directions
 from .state import LWPRState, RFState, RFStore, layout, take_rows
 
 
-def rf_predict(cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
+def rf_predict(
+    cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """One RF's prediction ŷ_k = β0 + Σ_{j≤R'} β_j s_j at x̂ and its variance σ_k² (spec §4).
 
     σ_k² = sum_e_cv2_{R'} / (sum_w_{R'} − SSp) · (1 + w Σ_{j≤R'} s_j² / SSs2_j).

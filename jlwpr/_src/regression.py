@@ -12,7 +12,9 @@ from .params import LWPRConfig, LWPRParams
 from .state import RFState
 
 
-def project(U: jax.Array, P: jax.Array, x: jax.Array, use: jax.Array) -> tuple[jax.Array, jax.Array]:
+def project(
+    U: jax.Array, P: jax.Array, x: jax.Array, use: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """PLS projections by the z-recursion z₁ = x, s_j = u_jᵀ z_j, z_{j+1} = z_j − p_j s_j.
 
     Args:
@@ -131,9 +133,21 @@ def update_rf(
     yp_rf = yp_post + beta0
 
     rf = rf._replace(
-        mean_x=mean_x, var_x=var_x, beta0=beta0, U=U, P=P, beta=beta, SXresYres=SXY,
-        SSXres=SSXres, SSs2=SSs2, SSYres=SSYres, sum_w=sum_w, SSp=SSp, sum_e2=sum_e2,
-        sum_e_cv2=sum_e_cv2, trustworthy=trustworthy,
+        mean_x=mean_x,
+        var_x=var_x,
+        beta0=beta0,
+        U=U,
+        P=P,
+        beta=beta,
+        SXresYres=SXY,
+        SSXres=SSXres,
+        SSs2=SSs2,
+        SSYres=SSYres,
+        sum_w=sum_w,
+        SSp=SSp,
+        sum_e2=sum_e2,
+        sum_e_cv2=sum_e_cv2,
+        trustworthy=trustworthy,
     )
 
     # (c) distance metric
@@ -180,7 +194,9 @@ def metric_gradient(
     gp = params.penalty / N
     h = w * jnp.sum(jnp.where(ok, s * s / SSs2, 0.0))
     W = rf.sum_w[0]
-    iE = jnp.where(rf.n_reg == 1, 0, jnp.where(rf.n_data[last] > 2 * N, last, jnp.maximum(last - 1, 0)))
+    iE = jnp.where(
+        rf.n_reg == 1, 0, jnp.where(rf.n_data[last] > 2 * N, last, jnp.maximum(last - 1, 0))
+    )
     E = rf.sum_e_cv2[iE]
     T = jnp.minimum(one, (rf.sum_e2 / (E + 1e-10)) ** 4)
     Ps = jnp.where(ok, s / SSs2, 0.0)
@@ -196,14 +212,16 @@ def metric_gradient(
     if cfg.meta:
         sPse = jnp.sum(s * Pse)
         ddJ1dwdw = (
-            2.0 * (e * e * h / w - e_cv2 / W) + E / (W * W)
+            2.0 * (e * e * h / w - e_cv2 / W)
+            + E / (W * W)
             + jnp.sum(4.0 * (Pse / W + Ps * sPse) * rf.H)
         ) / W
         curv = wW * ddJ2dMdM + ddwdMdM * dJ1dw + dwdM * dwdM * ddJ1dwdw
     else:
         curv = jnp.zeros_like(grad)
-    return dict(grad=grad, curv=curv, T=T, ok=ok, ok1=ok[0], h=h, dJ1dw=dJ1dw, dwdM=dwdM,
-                dJ2dM=dJ2dM)
+    return dict(
+        grad=grad, curv=curv, T=T, ok=ok, ok1=ok[0], h=h, dJ1dw=dJ1dw, dwdM=dwdM, dJ2dM=dJ2dM
+    )
 
 
 def update_metric(

@@ -105,7 +105,7 @@ class Layout:
         return RFStore(**{k: jnp.concatenate(v, -1) for k, v in parts.items()})
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def layout(cfg: LWPRConfig) -> Layout:
     """The packing of an RF for ``cfg`` (shapes only; cached per config)."""
     params = make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, dtype=jnp.float32)
@@ -168,7 +168,9 @@ class LWPRState(NamedTuple):
         c = self.config
         st = self.store
         shape = st.f.shape[:-2] + (c.n_out, c.capacity)
-        return layout(c).unpack(jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[-1:]), st))
+        return layout(c).unpack(
+            jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[-1:]), st)
+        )
 
     def with_rfs(self, rfs: RFState) -> LWPRState:
         """A copy of the state holding ``rfs`` (an edited ``state.rfs``)."""

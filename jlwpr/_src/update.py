@@ -232,7 +232,7 @@ def add_rf(
     rf = add_prune.make_rf(
         cfg, p, xn, p.init_M, p.init_D, p.init_alpha, b, min(2, cfg.n_in), slope=g, kappa=kappa
     )
-    O, K = cfg.n_out, cfg.capacity
+    O = cfg.n_out
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
     do = jnp.arange(O) == output
     store, _, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)

@@ -1,0 +1,295 @@
+"""Benchmarks of jlwpr: accuracy, RF counts and throughput on the cross function and on an 18-D
+Puma 560 inverse-dynamics stream (time-ordered sum-of-sines joint trajectories).
+
+Usage::
+
+    python benchmarks/bench_lwpr.py [--quick] [--out benchmarks/results_lwpr.json]
+
+Prints the figures and writes them as JSON. Compile time is measured separately from run time
+(every timed call is preceded by a warm-up call of the same shapes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)  # the dynamics oracle needs float64 (benchmark only)
+
+import jax.numpy as jnp  # noqa: E402
+
+import jlwpr  # noqa: E402
+
+F32 = jnp.float32
+
+
+def _block(x):
+    return jax.tree_util.tree_map(lambda a: a.block_until_ready(), x)
+
+
+def timed(fn, *args, repeat: int = 1):
+    """(result, compile+first-run seconds, steady-state seconds per call)."""
+    t0 = time.perf_counter()
+    out = _block(fn(*args))
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = _block(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, first, best
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+def cross(X):
+    x1, x2 = X[..., 0], X[..., 1]
+    return np.maximum.reduce(
+        [np.exp(-10 * x1**2), np.exp(-50 * x2**2), 1.25 * np.exp(-5 * (x1**2 + x2**2))]
+    )
+
+
+def puma_stream(n: int, seed: int = 0, rate_hz: float = 100.0, n_sines: int = 4):
+    """Time-ordered sum-of-sines joint trajectories of the Puma 560 and their torques.
+
+    Each joint follows q_j(t) = m_j + Σ_k A_jk sin(ω_jk t + φ_jk) inside its limits (total
+    amplitude 0.6 of the half range around the middle) with frequencies scaled so that the RMS
+    joint velocity is 1 rad/s; qd, qdd are the analytic derivatives. x = (q, qd, qdd) (18-D),
+    y = τ = inverse_dynamics(q, qd, qdd) (6 outputs, float64).
+
+    Returns:
+      (X, Y): (n, 18) and (n, 6) float64 arrays.
+    """
+    import dynamics
+
+    robot = dynamics.puma560()
+    rng = np.random.default_rng(seed)
+    qlim = np.asarray(robot.qlim)
+    mid, half = qlim.mean(1), 0.5 * (qlim[:, 1] - qlim[:, 0])
+    A = rng.uniform(0.5, 1.0, (6, n_sines))
+    A *= (0.6 * half / A.sum(1))[:, None]
+    w = rng.uniform(0.2, 1.0, (6, n_sines))
+    w *= (1.0 / np.sqrt(0.5 * np.sum((A * w) ** 2, 1)))[:, None]  # RMS qd = 1 rad/s
+    ph = rng.uniform(0, 2 * np.pi, (6, n_sines))
+    t = np.arange(n)[:, None, None] / rate_hz
+    arg = w * t + ph
+    q = mid + np.sum(A * np.sin(arg), -1)
+    qd = np.sum(A * w * np.cos(arg), -1)
+    qdd = -np.sum(A * w * w * np.sin(arg), -1)
+    f = jax.jit(jax.vmap(lambda a, b, c: dynamics.inverse_dynamics(robot, a, b, c)))
+    tau = np.asarray(f(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)))
+    return np.concatenate([q, qd, qdd], 1), tau
+
+
+# ----------------------------------------------------------------------------------------------
+# benchmarks
+
+
+def bench_cross(quick: bool):
+    """Config B of spec §7 (example_c/cross.c): 20k fresh points; 5 seeds (2 with --quick)."""
+    seeds = range(2 if quick else 5)
+    g = np.linspace(-1, 1, 41)
+    G = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    YT = cross(G)
+    res = dict(nmse=[], n_rfs=[])
+    s0 = jlwpr.init(
+        2, 1, capacity=128, active_size=16, dtype=F32, init_D=50.0, init_alpha=250.0, w_gen=0.2
+    )
+    for sd in seeds:
+        rng = np.random.default_rng(sd)
+        X = rng.uniform(-1, 1, (20000, 2))
+        Y = cross(X) + rng.uniform(-0.05, 0.05, 20000)
+        (s, _), first, t = timed(jlwpr.fit, s0, jnp.asarray(X, F32), jnp.asarray(Y, F32))
+        p, pf, pt = timed(lambda s, G: jlwpr.predict(s, G), s, jnp.asarray(G, F32), repeat=3)
+        pc, _, pct = timed(
+            lambda s, G: jlwpr.predict(s, G, conf=True), s, jnp.asarray(G, F32), repeat=3
+        )
+        res["nmse"].append(float(np.mean((YT - np.asarray(p)[:, 0]) ** 2) / np.var(YT)))
+        res["n_rfs"].append(int(jlwpr.num_rfs(s)[0]))
+        res.setdefault("fit_updates_per_s", []).append(20000 / t)
+        res.setdefault("predict_per_s", []).append(len(G) / pt)
+        res.setdefault("predict_conf_per_s", []).append(len(G) / pct)
+        res.setdefault("fit_compile_s", first - t)
+    return {k: (float(np.mean(v)) if isinstance(v, list) else v) for k, v in res.items()} | {
+        "nmse_sd": float(np.std(res["nmse"])),
+        "n_rfs_sd": float(np.std(res["n_rfs"])),
+        "reference": {"nmse": "0.023 ± 0.002", "n_rfs": "56 ± 2.8", "updates_per_s": 0.65e6},
+    }
+
+
+def bench_puma(n_train: int, quick: bool, capacity: int, max_reg: int, active_size: int):
+    """The 18-D Puma stream: accuracy per output, RF counts, throughput (1 and 6 outputs)."""
+    n_total = n_train + n_train // 10
+    X, Y = puma_stream(n_total)
+    test = np.zeros(n_total, bool)
+    test[10::11] = True  # every 11th sample held out (time-interleaved test set)
+    Xtr, Ytr, Xte, Yte = X[~test][:n_train], Y[~test][:n_train], X[test], Y[test]
+    norm_in = Xtr.std(0)
+    norm_out = Ytr.std(0)
+    out = dict(
+        n_train=int(len(Xtr)),
+        n_test=int(len(Xte)),
+        capacity=capacity,
+        max_reg=max_reg,
+        active_size=active_size,
+        init_D=0.25,
+        w_gen=0.1,
+        dtype="float32",
+    )
+    hyper = dict(init_D=0.25, init_alpha=250.0, w_gen=0.1, norm_in=norm_in)
+
+    # six outputs in one model
+    s6 = jlwpr.init(
+        18,
+        6,
+        capacity=capacity,
+        max_reg=max_reg,
+        active_size=active_size,
+        dtype=F32,
+        norm_out=norm_out,
+        **hyper,
+    )
+    Xj, Yj = jnp.asarray(Xtr, F32), jnp.asarray(Ytr, F32)
+    t0 = time.perf_counter()
+    c = jax.jit(jlwpr.fit).lower(s6, Xj, Yj).compile()
+    out["fit6_compile_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s6f, _ = _block(c(s6, Xj, Yj))
+    t6 = time.perf_counter() - t0
+    out["fit6_samples_per_s"] = n_train / t6
+    P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, F32)), np.float64)
+    out["nmse_per_output"] = (np.mean((P - Yte) ** 2, 0) / np.var(Yte, 0)).tolist()
+    out["n_rfs_per_output"] = np.asarray(jlwpr.num_rfs(s6f)).tolist()
+    out["n_refused"] = np.asarray(s6f.n_refused).tolist()
+    out["n_saturated"] = np.asarray(s6f.n_saturated).tolist()
+    out["n_reg_mean"] = float(np.asarray(s6f.rfs.n_reg)[np.asarray(s6f.rfs.active)].mean())
+    pf = jax.jit(lambda s, x: jlwpr.predict(s, x))
+    Xte_j = jnp.asarray(Xte, F32)
+    _, _, tp = timed(pf, s6f, Xte_j, repeat=2)
+    out["predict6_per_s_batched"] = len(Xte) / tp
+
+    # one output (joint 1), the target of ≥ 20k updates/s at ≈ 500 RFs
+    s1 = jlwpr.init(
+        18,
+        1,
+        capacity=capacity,
+        max_reg=max_reg,
+        active_size=active_size,
+        dtype=F32,
+        norm_out=norm_out[:1],
+        **hyper,
+    )
+    Y1 = Yj[:, :1]
+    t0 = time.perf_counter()
+    c1 = jax.jit(jlwpr.fit).lower(s1, Xj, Y1).compile()
+    out["fit1_compile_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s1f, _ = _block(c1(s1, Xj, Y1))
+    out["fit1_updates_per_s"] = n_train / (time.perf_counter() - t0)
+    out["fit1_n_rfs"] = int(jlwpr.num_rfs(s1f)[0])
+    # steady state: re-feed the last 5000 samples to the trained model
+    m = min(5000, n_train)
+    (s1g, _), _, tr = timed(jlwpr.fit, s1f, Xj[-m:], Y1[-m:])
+    out["fit1_steady_updates_per_s"] = m / tr
+    _, _, tp1 = timed(pf, s1f, Xte_j, repeat=2)
+    out["predict1_per_s_batched"] = len(Xte) / tp1
+
+    # per-call update / predict (python loop over jitted calls)
+    k = 200 if quick else 1000
+    s = s1f
+    s, _ = _block(jlwpr.update(s, Xj[0], Y1[0]))
+    t0 = time.perf_counter()
+    for i in range(k):
+        s, yp = jlwpr.update(s, Xj[i], Y1[i])
+    _block(yp)
+    out["update1_per_call_per_s"] = k / (time.perf_counter() - t0)
+    _block(jlwpr.predict(s1f, Xte_j[0]))
+    t0 = time.perf_counter()
+    for i in range(k):
+        yp = jlwpr.predict(s1f, Xte_j[i])
+    _block(yp)
+    out["predict1_per_call_per_s"] = k / (time.perf_counter() - t0)
+
+    # vmapped learners (one output each, different init_D), shorter stream
+    mv = 2000 if quick else 5000
+    for B in (8, 64):
+        ps = [
+            jlwpr.make_params(
+                18,
+                1,
+                dtype=F32,
+                init_D=0.25 * (1 + 0.05 * i),
+                init_alpha=250.0,
+                w_gen=0.1,
+                norm_in=norm_in,
+                norm_out=norm_out[:1],
+            )
+            for i in range(B)
+        ]
+        Pb = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
+        cap_v = 256
+
+        def run(p, X=Xj[:mv], Y=Y1[:mv], cap_v=cap_v):
+            st = jlwpr.init(
+                18, 1, capacity=cap_v, max_reg=max_reg, active_size=active_size, params=p
+            )
+            return jlwpr.fit(st, X, Y)
+
+        fv = jax.jit(jax.vmap(run))
+        t0 = time.perf_counter()
+        cv = fv.lower(Pb).compile()
+        out[f"vmap{B}_compile_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sv, _ = _block(cv(Pb))
+        dt = time.perf_counter() - t0
+        out[f"vmap{B}_updates_per_s_total"] = B * mv / dt
+        out[f"vmap{B}_n_rfs_mean"] = float(np.mean(np.asarray(jlwpr.num_rfs(sv))))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (about a minute)")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results_lwpr.json"))
+    ap.add_argument("--n-train", type=int, default=None)
+    ap.add_argument("--capacity", type=int, default=1024)
+    ap.add_argument("--max-reg", type=int, default=4)
+    ap.add_argument("--active-size", type=int, default=48)
+    ap.add_argument("--skip-cross", action="store_true")
+    ap.add_argument("--skip-puma", action="store_true")
+    a = ap.parse_args(argv)
+    n_train = a.n_train or (10_000 if a.quick else 50_000)
+    res = dict(
+        machine=dict(
+            platform=platform.platform(),
+            cpus=os.cpu_count(),
+            jax=jax.__version__,
+            backend=jax.default_backend(),
+        ),
+        quick=a.quick,
+    )
+    if not a.skip_cross:
+        res["cross_B"] = bench_cross(a.quick)
+        print(json.dumps({"cross_B": res["cross_B"]}, indent=1))
+    if not a.skip_puma:
+        res["puma18"] = bench_puma(n_train, a.quick, a.capacity, a.max_reg, a.active_size)
+        print(json.dumps({"puma18": res["puma18"]}, indent=1))
+    with open(a.out, "w") as f:
+        json.dump(res, f, indent=1)
+    print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
