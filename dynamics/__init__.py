@@ -8,10 +8,15 @@ creating a robot (this package never flips it for you).
 from dynamics.friction import friction
 from dynamics.kinematics import fkine, link_frames
 from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
+from dynamics.priors import PRIOR_KINDS, make_prior, split_x
 from dynamics.rnea import rnea
+from dynamics.streams import sum_of_sines_stream
 from dynamics.robot import Robot, armature, friction_coefficients, perturb, puma560
 
 __all__ = [
+    "PRIOR_KINDS",
+    "make_prior",
+    "split_x",
     "Robot",
     "armature",
     "bias_forces",
@@ -26,4 +31,5 @@ __all__ = [
     "perturb",
     "puma560",
     "rnea",
+    "sum_of_sines_stream",
 ]

@@ -1,0 +1,201 @@
+"""Speed of the Puma 560 model: inverse dynamics, its 6x18 Jacobian, the plants; oracles beside.
+
+Prints a table and writes JSON (default ``benchmarks/results_dynamics.json``). Compile time is
+reported separately from steady-state time. Usage::
+
+    python benchmarks/bench_dynamics.py [--quick] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+from dynamics.runtime import configure
+
+configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dynamics  # noqa: E402
+from dynamics.plant import brax_plant, native_plant  # noqa: E402
+
+
+def _block(x):
+    return jax.block_until_ready(x)
+
+
+def steady(fn, *args, min_time=0.5, max_calls=10_000):
+    """Median wall time of one call (s), over repeated calls taking at least ``min_time``."""
+    _block(fn(*args))
+    times = []
+    start = time.perf_counter()
+    while time.perf_counter() - start < min_time and len(times) < max_calls:
+        t = time.perf_counter()
+        _block(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def compiled(fn, *args):
+    """(compiled function, compile seconds) of ``jax.jit(fn)`` for these arguments."""
+    t = time.perf_counter()
+    c = jax.jit(fn).lower(*args).compile()
+    return c, time.perf_counter() - t
+
+
+def states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    robot = dynamics.puma560()
+    qlim = np.asarray(robot.qlim)
+    q = rng.uniform(qlim[:, 0], qlim[:, 1], (n, 6))
+    return np.concatenate([q, rng.uniform(-3, 3, (n, 6)), rng.uniform(-10, 10, (n, 6))], 1)
+
+
+def bench_model(batches, results):
+    robot = dynamics.puma560()
+
+    def tau(x):
+        return dynamics.inverse_dynamics(robot, x[:6], x[6:12], x[12:])
+
+    fns = {"inverse_dynamics": tau, "jacfwd": jax.jacfwd(tau), "jacrev": jax.jacrev(tau)}
+    for name, fn in fns.items():
+        for b in batches:
+            x = jnp.asarray(states(b))
+            c, tc = compiled(jax.vmap(fn), x)
+            t = steady(c, x)
+            results.append(dict(what=name, batch=b, us_per_state=1e6 * t / b, compile_s=tc))
+            print(f"{name:18s} batch {b:6d}: {1e6 * t / b:9.3f} us/state   (compile {tc:.2f} s)")
+    # Per call from Python with one state (dispatch included).
+    x1 = jnp.asarray(states(1)[0])
+    for name, fn in fns.items():
+        c, tc = compiled(fn, x1)
+        t = steady(c, x1)
+        results.append(
+            dict(what=f"{name} single call", batch=1, us_per_state=1e6 * t, compile_s=tc)
+        )
+        print(f"{name:18s} single call : {1e6 * t:9.3f} us       (compile {tc:.2f} s)")
+    # Inside a jitted lax.scan, one state per step (the closed loop's situation).
+    steps = 2000
+    xs = jnp.asarray(states(steps))
+    for name, fn in fns.items():
+
+        def scan(xs, fn=fn):
+            return jax.lax.scan(lambda c, x: (c + jnp.sum(fn(x)), None), 0.0, xs)[0]
+
+        c, tc = compiled(scan, xs)
+        t = steady(c, xs, min_time=1.0)
+        results.append(
+            dict(what=f"{name} in scan", batch=1, us_per_state=1e6 * t / steps, compile_s=tc)
+        )
+        print(f"{name:18s} in lax.scan : {1e6 * t / steps:9.3f} us/step  (compile {tc:.2f} s)")
+
+
+def bench_plants(results, steps):
+    robot = dynamics.puma560()
+    q0 = jnp.asarray(np.deg2rad([0, 33.4, -192.0, 0, 68.6, 0]))
+    for name, make in (("native", native_plant), ("brax", brax_plant)):
+        plant = make(robot)
+        taus = jnp.asarray(np.random.default_rng(0).normal(0, 5, (steps, 6)))
+        s0 = plant.init(q0, jnp.zeros(6))
+
+        def roll(s, taus, plant=plant):
+            return jax.lax.scan(lambda s, u: (plant.step(s, u), None), s, taus)[0]
+
+        c, tc = compiled(roll, s0, taus)
+        t = steady(c, s0, taus, min_time=1.0)
+        results.append(
+            dict(
+                what=f"{name} plant step in scan",
+                batch=1,
+                us_per_state=1e6 * t / steps,
+                compile_s=tc,
+            )
+        )
+        print(
+            f"{name:6s} plant step in lax.scan: {1e6 * t / steps:8.3f} us/step (compile {tc:.2f} s)"
+        )
+        for b in (32,):
+            s0b = jax.vmap(plant.init)(jnp.tile(q0, (b, 1)), jnp.zeros((b, 6)))
+            c, tc = compiled(jax.vmap(roll, in_axes=(0, None)), s0b, taus)
+            t = steady(c, s0b, taus, min_time=1.0)
+            per = 1e6 * t / steps / b
+            results.append(
+                dict(
+                    what=f"{name} plant step in scan, vmap {b}",
+                    batch=b,
+                    us_per_state=per,
+                    compile_s=tc,
+                )
+            )
+            print(
+                f"{name:6s} plant step, vmap {b}:     {per:8.3f} us/step/sim (compile {tc:.2f} s)"
+            )
+
+
+def bench_oracles(results, n):
+    import pinocchio as pin
+    import roboticstoolbox as rtb
+
+    from tests.oracles import pinocchio_model
+
+    robot = dynamics.puma560()
+    model = pinocchio_model(robot)
+    data = model.createData()
+    x = states(n)
+    q, qd, qdd = x[:, :6], x[:, 6:12], x[:, 12:]
+    for name, fn in (
+        ("pinocchio rnea", lambda i: pin.rnea(model, data, q[i], qd[i], qdd[i])),
+        (
+            "pinocchio computeRNEADerivatives",
+            lambda i: pin.computeRNEADerivatives(model, data, q[i], qd[i], qdd[i]),
+        ),
+    ):
+        t = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        per = 1e6 * (time.perf_counter() - t) / n
+        results.append(dict(what=name, batch=1, us_per_state=per, compile_s=0.0))
+        print(f"{name:34s}: {per:8.3f} us/state (Python loop)")
+    p = rtb.models.DH.Puma560()
+    t = time.perf_counter()
+    for i in range(min(n, 2000)):
+        p.rne(q[i], qd[i], qdd[i])
+    per = 1e6 * (time.perf_counter() - t) / min(n, 2000)
+    results.append(dict(what="rtb rne single", batch=1, us_per_state=per, compile_s=0.0))
+    print(f"{'rtb rne (single state)':34s}: {per:8.3f} us/state")
+    t = time.perf_counter()
+    p.rne(q, qd, qdd)
+    per = 1e6 * (time.perf_counter() - t) / n
+    results.append(dict(what="rtb rne trajectory", batch=n, us_per_state=per, compile_s=0.0))
+    print(f"{'rtb rne (trajectory)':34s}: {per:8.3f} us/state")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller batches and fewer steps")
+    ap.add_argument("--out", default="benchmarks/results_dynamics.json")
+    args = ap.parse_args(argv)
+    batches = (1, 100, 1000) if args.quick else (1, 100, 10_000)
+    results = []
+    bench_model(batches, results)
+    bench_plants(results, 1000 if args.quick else 5000)
+    bench_oracles(results, 1000 if args.quick else 10_000)
+    meta = dict(
+        machine=platform.machine(),
+        processor=platform.processor(),
+        jax=jax.__version__,
+        devices=[str(d) for d in jax.devices()],
+        cpu_count=__import__("os").cpu_count(),
+    )
+    with open(args.out, "w") as f:
+        json.dump(dict(meta=meta, results=results), f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
