@@ -85,7 +85,7 @@ def bench_model(batches, results):
     for name, fn in fns.items():
 
         def scan(xs, fn=fn):
-            return jax.lax.scan(lambda c, x: (c + jnp.sum(fn(x)), None), 0.0, xs)[0]
+            return jax.lax.scan(lambda acc, x: (acc + jnp.sum(fn(x)), None), 0.0, xs)[0]
 
         c, tc = compiled(scan, xs)
         t = steady(c, xs, min_time=1.0)
