@@ -10,8 +10,8 @@ from dynamics.kinematics import fkine, link_frames
 from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
 from dynamics.priors import PRIOR_KINDS, make_prior, split_x
 from dynamics.rnea import rnea
-from dynamics.streams import sum_of_sines_stream
 from dynamics.robot import Robot, armature, friction_coefficients, perturb, puma560
+from dynamics.streams import sum_of_sines_stream
 
 __all__ = [
     "PRIOR_KINDS",

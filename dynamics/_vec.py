@@ -1,62 +1,120 @@
-"""3-vectors as tuples of scalars.
+"""3-vectors as tuples of scalars, with constant folding of exact zeros and ones.
 
 The RNEA is written on scalars rather than on small matrices: under `jax.vmap` every operation is
 then an elementwise op on a batch, which XLA fuses well, whereas batched 3x3 products lower to slow
 small-matrix kernels on CPU (spec `puma560.md` section 3: 2.6 us against 8.5-21 us per Jacobian).
+
+A scalar is either a JAX array (traced or not) or a Python float. Python floats come from robot
+parameters known at trace time (`constant`); products with an exact 0 or +-1 and sums with an
+exact 0 are folded before XLA sees them, which removes most of the work for a robot like the Puma
+(zero link offsets, twists of 0 or +-90 degrees, diagonal inertias, COMs on axes).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
-Vec = tuple  # (x, y, z) of scalar arrays
+Vec = tuple  # (x, y, z) of scalars
 
 
-def add(*vs: Vec) -> Vec:
-    return tuple(sum(c) for c in zip(*vs, strict=True))
+def constant(x, snap: bool = False):
+    """``x`` as nested Python floats if it is concrete, else unchanged (a tracer).
+
+    With ``snap``, values within 1e-15 of 0 or +-1 become exact (cos(pi/2) = 6e-17 becomes 0).
+    """
+    if isinstance(x, jax.core.Tracer):
+        return x
+    a = np.asarray(x, dtype=np.float64)
+    if snap:
+        a = np.where(np.abs(a) < 1e-15, 0.0, a)
+        a = np.where(np.abs(np.abs(a) - 1.0) < 1e-15, np.sign(a), a)
+    return a.tolist()
+
+
+def _is(x, value: float) -> bool:
+    return isinstance(x, float) and x == value
+
+
+def mul(a, b):
+    if _is(a, 0.0) or _is(b, 0.0):
+        return 0.0
+    if _is(a, 1.0):
+        return b
+    if _is(b, 1.0):
+        return a
+    if _is(a, -1.0):
+        return -b
+    if _is(b, -1.0):
+        return -a
+    return a * b
+
+
+def add(*xs):
+    """Sum of scalars, skipping exact zeros."""
+    terms = [x for x in xs if not _is(x, 0.0)]
+    if not terms:
+        return 0.0
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def sub(a, b):
+    if _is(b, 0.0):
+        return a
+    if _is(a, 0.0):
+        return -b
+    return a - b
+
+
+def vadd(*vs: Vec) -> Vec:
+    return tuple(add(*c) for c in zip(*vs, strict=True))
 
 
 def scale(s, v: Vec) -> Vec:
-    return (s * v[0], s * v[1], s * v[2])
+    return (mul(s, v[0]), mul(s, v[1]), mul(s, v[2]))
 
 
 def cross(a: Vec, b: Vec) -> Vec:
     return (
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
+        sub(mul(a[1], b[2]), mul(a[2], b[1])),
+        sub(mul(a[2], b[0]), mul(a[0], b[2])),
+        sub(mul(a[0], b[1]), mul(a[1], b[0])),
     )
 
 
 def matvec(m, v: Vec) -> Vec:
-    """m: (3, 3) array (traced), v: Vec."""
-    return tuple(m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3))
+    """m: 3x3 nested (lists of) scalars, v: Vec."""
+    return tuple(add(mul(m[i][0], v[0]), mul(m[i][1], v[1]), mul(m[i][2], v[2])) for i in range(3))
 
 
 def rot(c, v: Vec) -> Vec:
     """R v with R = Rz(theta) Rx(alpha); c = (cos theta, sin theta, cos alpha, sin alpha)."""
     ct, st, ca, sa = c
-    w1 = ca * v[1] - sa * v[2]
-    w2 = sa * v[1] + ca * v[2]
-    return (ct * v[0] - st * w1, st * v[0] + ct * w1, w2)
+    w1 = sub(mul(ca, v[1]), mul(sa, v[2]))
+    w2 = add(mul(sa, v[1]), mul(ca, v[2]))
+    return (sub(mul(ct, v[0]), mul(st, w1)), add(mul(st, v[0]), mul(ct, w1)), w2)
 
 
 def rot_t(c, v: Vec) -> Vec:
     """R^T v with R = Rz(theta) Rx(alpha)."""
     ct, st, ca, sa = c
-    u0 = ct * v[0] + st * v[1]
-    u1 = -st * v[0] + ct * v[1]
-    return (u0, ca * u1 + sa * v[2], -sa * u1 + ca * v[2])
+    u0 = add(mul(ct, v[0]), mul(st, v[1]))
+    u1 = sub(mul(ct, v[1]), mul(st, v[0]))
+    return (u0, add(mul(ca, u1), mul(sa, v[2])), sub(mul(ca, v[2]), mul(sa, u1)))
 
 
-def stack(scalars) -> jnp.ndarray:
-    """Stack scalars (each of the same shape) along a new leading axis.
+def stack(scalars, like) -> jnp.ndarray:
+    """Stack scalars along a new leading axis, with the shape and dtype of ``like``'s elements.
 
     Written as a chain of in-place updates rather than `jnp.stack`: XLA's CPU fusion emitter
     fuses a concatenate with the whole scalar DAG that feeds it and then recomputes that DAG for
     every operand, which made the RNEA about 100x slower (measured with jax 0.10.2).
     """
-    out = jnp.zeros((len(scalars),) + jnp.shape(scalars[0]), jnp.result_type(*scalars))
+    out = jnp.zeros((len(scalars),) + jnp.shape(like), jnp.result_type(like))
     for i, s in enumerate(scalars):
         out = out.at[i].set(s)
     return out

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dynamics import _vec as v
 from dynamics.robot import Robot, armature, check_joint_vector
@@ -33,45 +34,51 @@ def rnea_rigid(robot: Robot, q, qd, qdd, gravity=None) -> jax.Array:
     """Rigid-body joint torques, no armature, no friction, (n,).
 
     Shapes are not checked here (see `rnea`). ``gravity`` overrides ``robot.gravity`` (3,).
+    Parameters known at trace time are folded into the graph (see `dynamics._vec`).
     """
     n = robot.n
-    g = robot.gravity if gravity is None else gravity
-    rots, pstar, com = [], [], []
+    g = v.constant(robot.gravity if gravity is None else gravity)
+    a, d, offset = v.constant(robot.a), v.constant(robot.d), v.constant(robot.offset)
+    m, r, inertia = v.constant(robot.m), v.constant(robot.r), v.constant(robot.I)
+    alpha = robot.alpha if isinstance(robot.alpha, jax.core.Tracer) else np.asarray(robot.alpha)
+    cos_a, sin_a = v.constant(jnp.cos(alpha), snap=True), v.constant(jnp.sin(alpha), snap=True)
+    rots, pstar = [], []
     for i in range(n):
-        theta = q[i] + robot.offset[i]
-        ca, sa = jnp.cos(robot.alpha[i]), jnp.sin(robot.alpha[i])
-        rots.append((jnp.cos(theta), jnp.sin(theta), ca, sa))
-        pstar.append((robot.a[i], robot.d[i] * sa, robot.d[i] * ca))
-        com.append((robot.r[i, 0], robot.r[i, 1], robot.r[i, 2]))
+        theta = v.add(q[i], offset[i])
+        rots.append((jnp.cos(theta), jnp.sin(theta), cos_a[i], sin_a[i]))
+        pstar.append((a[i], v.mul(d[i], sin_a[i]), v.mul(d[i], cos_a[i])))
 
-    zero = jnp.zeros_like(q[0])
-    w = (zero, zero, zero)
-    dw = (zero, zero, zero)
-    dv = (-g[0] + zero, -g[1] + zero, -g[2] + zero)
+    w = dw = (0.0, 0.0, 0.0)
+    dv = (v.mul(-1.0, g[0]), v.mul(-1.0, g[1]), v.mul(-1.0, g[2]))
     forces, moments = [], []
     for i in range(n):
         c = rots[i]
         w_prev = w
-        w = v.rot_t(c, (w_prev[0], w_prev[1], w_prev[2] + qd[i]))
-        dw = v.rot_t(c, (dw[0] + w_prev[1] * qd[i], dw[1] - w_prev[0] * qd[i], dw[2] + qdd[i]))
-        dv = v.add(v.cross(dw, pstar[i]), v.cross(w, v.cross(w, pstar[i])), v.rot_t(c, dv))
-        acc_com = v.add(v.cross(dw, com[i]), v.cross(w, v.cross(w, com[i])), dv)
-        forces.append(v.scale(robot.m[i], acc_com))
-        inertia = robot.I[i]
-        moments.append(v.add(v.matvec(inertia, dw), v.cross(w, v.matvec(inertia, w))))
+        w = v.rot_t(c, (w_prev[0], w_prev[1], v.add(w_prev[2], qd[i])))
+        dw = v.rot_t(
+            c,
+            (
+                v.add(dw[0], v.mul(w_prev[1], qd[i])),
+                v.sub(dw[1], v.mul(w_prev[0], qd[i])),
+                v.add(dw[2], qdd[i]),
+            ),
+        )
+        dv = v.vadd(v.cross(dw, pstar[i]), v.cross(w, v.cross(w, pstar[i])), v.rot_t(c, dv))
+        acc_com = v.vadd(v.cross(dw, r[i]), v.cross(w, v.cross(w, r[i])), dv)
+        forces.append(v.scale(m[i], acc_com))
+        moments.append(v.vadd(v.matvec(inertia[i], dw), v.cross(w, v.matvec(inertia[i], w))))
 
-    f = (zero, zero, zero)
-    nn = (zero, zero, zero)
+    f = nn = (0.0, 0.0, 0.0)
     tau = [None] * n
     for i in reversed(range(n)):
         if i < n - 1:
             c = rots[i + 1]
-            nn = v.rot(c, v.add(nn, v.cross(v.rot_t(c, pstar[i]), f)))
+            nn = v.rot(c, v.vadd(nn, v.cross(v.rot_t(c, pstar[i]), f)))
             f = v.rot(c, f)
-        nn = v.add(nn, v.cross(v.add(pstar[i], com[i]), forces[i]), moments[i])
-        f = v.add(f, forces[i])
-        tau[i] = nn[1] * rots[i][3] + nn[2] * rots[i][2]
-    return v.stack(tau)
+        nn = v.vadd(nn, v.cross(v.vadd(pstar[i], r[i]), forces[i]), moments[i])
+        f = v.vadd(f, forces[i])
+        tau[i] = v.add(v.mul(nn[1], rots[i][3]), v.mul(nn[2], rots[i][2]))
+    return v.stack(tau, like=q[0])
 
 
 def rnea(robot: Robot, q, qd, qdd) -> jax.Array:

@@ -1,0 +1,125 @@
+"""Prior-knowledge LWPR on the Puma 560: the cost of creating prior RFs, and nMSE over time.
+
+1. The cost of a `PriorLearner.predict` that creates prior-initialised RFs (one per output: the
+   prior, its 6x18 Jacobian and six RF writes) against one that does not (plain prediction).
+2. Test nMSE over time on a time-ordered sum-of-sines stream of the true robot, learning with
+   the +10 % model as prior: ``none``, ``gravity`` and ``full`` (Taylor RFs, the paper), and the
+   ``full`` prior as a mean function (residual mode). Test points interleave the training ones.
+
+Prints tables and writes JSON (default ``benchmarks/results_prior.json``). Usage::
+
+    python benchmarks/bench_prior.py [--quick] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from dynamics.runtime import configure
+
+configure()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dynamics  # noqa: E402
+import jlwpr  # noqa: E402
+
+LEARNER = dict(capacity=1024, active_size=32, init_D=2.0, w_gen=0.2, init_alpha=10.0)
+KAPPA = 10.0
+
+
+def median_time(fn, *args, repeats=200):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def bench_creation(model, norm):
+    learner = jlwpr.prior_learner(dynamics.make_prior(model, "full"), kappa=KAPPA)
+    empty = jlwpr.init(18, 6, norm_in=norm, **LEARNER)
+    x = np.asarray(dynamics.sum_of_sines_stream(dynamics.puma560(), 1)[0][0])
+    _, with_rf = learner.predict(empty, x)
+    t0 = time.perf_counter()
+    jax.block_until_ready(learner.predict(empty, x))
+    compile_s = time.perf_counter() - t0
+    creating = median_time(learner.predict, empty, x)
+    reusing = median_time(learner.predict, with_rf, x)
+    plain = median_time(lambda s, x: jlwpr.predict(s, x), with_rf, x)
+    rows = dict(
+        creating_us=1e6 * creating, not_creating_us=1e6 * reusing, plain_predict_us=1e6 * plain,
+        compile_s=compile_s,
+    )
+    print("prediction that creates 6 prior RFs: {creating_us:8.1f} us".format(**rows))
+    print("prediction that creates none:        {not_creating_us:8.1f} us".format(**rows))
+    print("plain jlwpr.predict (no prior):      {plain_predict_us:8.1f} us".format(**rows))
+    return rows
+
+
+def nmse(learner, state, X, Y):
+    run = jax.jit(lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x)[::-1], s, xs)[1])
+    return np.mean((np.asarray(run(state, X)) - Y) ** 2, 0) / Y.var(0)
+
+
+def bench_learning(robot, model, n, checkpoints, norm):
+    X, Y = dynamics.sum_of_sines_stream(robot, 2 * n, seed=0)
+    Xtr, Ytr, Xte, Yte = X[::2], Y[::2], X[1::2], Y[1::2]
+    runs = {
+        "none": (None, "taylor"),
+        "gravity": (dynamics.make_prior(model, "gravity"), "taylor"),
+        "full": (dynamics.make_prior(model, "full"), "taylor"),
+        "full, residual": (dynamics.make_prior(model, "full"), "residual"),
+    }
+    bounds = np.linspace(0, n, checkpoints + 1).astype(int)
+    out = {}
+    for name, (prior, mode) in runs.items():
+        learner = jlwpr.prior_learner(prior, kappa=KAPPA, mode=mode)
+        state = jlwpr.init(18, 6, norm_in=norm, **LEARNER)
+        curve, wall = [], 0.0
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            if lo == 0:
+                curve.append(dict(samples=0, nmse=nmse(learner, state, Xte, Yte).tolist(), rfs=0))
+            t = time.perf_counter()
+            state, _ = jax.block_until_ready(learner.fit(state, Xtr[lo:hi], Ytr[lo:hi]))
+            wall += time.perf_counter() - t
+            e = nmse(learner, state, Xte, Yte)
+            curve.append(dict(samples=int(hi), nmse=e.tolist(), rfs=np.asarray(jlwpr.num_rfs(state)).tolist()))
+        out[name] = dict(curve=curve, train_wall_s=wall)
+        print(f"\n{name}: (training wall time {wall:.1f} s, compile included)")
+        print("  samples  mean nMSE   per joint")
+        for c in curve:
+            print(f"  {c['samples']:7d}  {np.mean(c['nmse']):8.4f}   {np.round(c['nmse'], 4)}")
+    prior_err = np.mean((np.asarray(jax.vmap(dynamics.make_prior(model, "full"))(Xte)) - Yte) ** 2, 0)
+    out["full prior alone"] = (prior_err / Yte.var(0)).tolist()
+    print(f"\nthe +10 % full model alone: mean nMSE {np.mean(out['full prior alone']):.4f}")
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a shorter stream")
+    ap.add_argument("--out", default="benchmarks/results_prior.json")
+    args = ap.parse_args(argv)
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=1.1)
+    n = 3000 if args.quick else 20000
+    norm = dynamics.sum_of_sines_stream(robot, 2 * n, seed=0)[0].std(0)
+    results = dict(
+        settings=dict(LEARNER, kappa=KAPPA, stream_samples=n, rate_hz=100.0, norm_in="stream std"),
+        creation=bench_creation(model, norm),
+        learning=bench_learning(robot, model, n, 3 if args.quick else 5, norm),
+        devices=[str(d) for d in jax.devices()],
+    )
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
