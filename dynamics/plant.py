@@ -247,7 +247,8 @@ def rollout(
 # ~30 us per call inside a jitted scan on CPU and several hundred us per RK4 step, because XLA's CPU
 # fusion duplicates the shared scalar subexpressions of the unrolled graph. The articulated-body
 # algorithm below computes the same qdd in O(n), on scalars, with the structural zeros of the
-# (concrete) robot folded at trace time; it is ~5 us per call. Tested against
+# (concrete) robot folded at trace time (including cos(alpha) = 6e-17 for alpha = +-pi/2, taken as
+# 0); it is ~5 us per call. Tested against
 # `dynamics.forward_dynamics` to 1e-10 (tests/test_plant.py).
 #
 # Scalars are jax arrays or Python floats; Python 0.0 / 1.0 are folded while tracing.
@@ -368,7 +369,10 @@ def _aba(robot: Robot, q: jax.Array, qd: jax.Array, tau: jax.Array) -> jax.Array
     arm = _scalars(armature(robot))
     try:
         alpha = np.asarray(robot.alpha, dtype=np.float64)
-        ca, sa = np.cos(alpha).tolist(), np.sin(alpha).tolist()
+        # cos(+-pi/2) = 6e-17 is folded to an exact 0 (halves the graph; a 1e-17 relative change)
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        ca = np.where(np.abs(ca) < 1e-15, 0.0, ca).tolist()
+        sa = np.where(np.abs(sa) < 1e-15, 0.0, sa).tolist()
     except Exception:
         ca, sa = _scalars(jnp.cos(robot.alpha)), _scalars(jnp.sin(robot.alpha))
     theta = q + robot.offset
