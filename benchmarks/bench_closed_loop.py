@@ -1,0 +1,88 @@
+"""Closed-loop speed: simulated seconds per wall second for CT and each LWPR controller.
+
+Usage::
+
+    python benchmarks/bench_closed_loop.py [--plant brax|native] [--cycles 2] [--out FILE.json]
+
+One run at a time on the CPU; compile time is measured separately (``jit.lower().compile()``),
+then ``--cycles`` slow cycles (10.8 s each) are run from a fresh model in chunks of 864 control
+steps (the loop of ``python -m sweeps.paper``). The LWPR cost grows with the number of RFs, so
+the figure is for a model that starts empty and learns during the timed cycles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from dynamics.runtime import configure  # noqa: E402
+
+configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dynamics  # noqa: E402
+from sweeps import protocol as proto  # noqa: E402
+from sweeps.closed_loop import LoopParams, Reference, make_closed_loop  # noqa: E402
+from sweeps.control import default_gains  # noqa: E402
+from sweeps.paper import _loop_configs  # noqa: E402
+from sweeps.settings import Settings, init_lwpr, normalisation  # noqa: E402
+from sweeps.trajectory import SPEEDS, joint_trajectory  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--cycles", type=int, default=2)
+    p.add_argument("--controllers", default="full,gravity,none,full-residual")
+    p.add_argument("--config", default=None)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    settings = Settings.from_json(a.config)
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=settings.model_scale)
+    traj, _ = joint_trajectory(robot, SPEEDS["slow"], 1.0 / 400.0)
+    ref = Reference(traj.q, traj.qd, traj.qdd)
+    tau = jax.vmap(lambda x, y, z: dynamics.inverse_dynamics(model, x, y, z))(traj.q, traj.qd, traj.qdd)
+    norm_in, norm_out = normalisation(traj, np.abs(np.asarray(tau)).max(0))
+    params = LoopParams(default_gains(model, traj.q[0], omega=settings.omega, zeta=settings.zeta),
+                        jnp.asarray(settings.kappa))
+    chunk = 864
+    out = {}
+    for cfg in _loop_configs([c for c in a.controllers.split(",") if c], a.plant):
+        loop = make_closed_loop(robot, cfg)
+        lw = init_lwpr(settings, norm_in, norm_out) if cfg.controller == "lwpr" else None
+        s0 = loop.init(traj.q[0], jnp.zeros(6), lw)
+        t0 = time.time()
+        loop.run.lower(model, params, s0, Reference(*(x[:chunk] for x in ref))).compile()
+        t_compile = time.time() - t0
+        loop.run(model, params, s0, Reference(*(x[:chunk] for x in ref)))  # warm the cache
+        t0 = time.time()
+        _, res = proto.run_stage(loop, model, params, s0, ref, a.cycles, chunk=chunk)
+        wall = time.time() - t0
+        sim = a.cycles * 10.8
+        out[cfg.name] = dict(compile_s=t_compile, wall_s=wall, sim_s=sim, realtime=sim / wall,
+                             us_per_step=wall / (sim * 400) * 1e6,
+                             final_rfs=np.asarray(res.n_rfs[-1]).tolist())
+        print(f"{cfg.name:<22} compile {t_compile:6.1f} s   {sim / wall:6.2f} sim-s/wall-s   "
+              f"{out[cfg.name]['us_per_step']:7.0f} us/step   RFs {out[cfg.name]['final_rfs']}",
+              flush=True)
+    meta = dict(plant=a.plant, cycles=a.cycles, settings=settings.to_dict(),
+                python=platform.python_version(), jax=jax.__version__, cpus=os.cpu_count(),
+                load_avg=os.getloadavg())
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(dict(meta=meta, results=out), f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Reproduce the paper's Tables 1 and 2 and Fig. 2: ``python -m sweeps.paper [--quick]``.
+
+Runs CT and the LWPR controllers (full, gravity and no prior; the full prior in the residual mode)
+on the slow then the fast asterisk, learning online at 400 Hz, and writes to ``--out``:
+``table1.md/.csv/.json``, ``table2.*``, ``fig2_asterisk.png``, ``learning_curves_table{1,2}.png``,
+``rfs.png``, ``summary.json`` (settings, runtimes, all per-cycle RMS curves).
+
+Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
+after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
+to Table 2's slow stage and its fast stage (the same numbers as two separate runs, less work).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m sweeps.paper", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true",
+                   help="shortened protocol (slow 21.6/32.4 s, fast 4.32/6.48 s of training)")
+    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--out", default="results", help="results folder (default: results/)")
+    p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
+    p.add_argument("--controllers", default="full,gravity,none,full-residual",
+                   help="comma-separated LWPR priors (full, rbd, gravity, none; "
+                        "suffix -residual for the residual mode)")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def _loop_configs(names, plant):
+    from sweeps.closed_loop import LoopConfig
+
+    cfgs = [LoopConfig(controller="ct", plant=plant)]
+    for n in names:
+        prior, _, mode = n.partition("-")
+        cfgs.append(LoopConfig(controller="lwpr", prior=prior, mode=mode or "taylor", plant=plant))
+    return cfgs
+
+
+def run(args) -> dict:
+    """Run the experiment of ``args`` (see `parse_args`); returns the summary dict."""
+    from dynamics.runtime import configure
+
+    configure()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    import dynamics
+    from sweeps import protocol as proto
+    from sweeps import report
+    from sweeps.closed_loop import LoopParams, Reference, make_closed_loop
+    from sweeps.control import default_gains
+    from sweeps.settings import Settings, init_lwpr, normalisation
+    from sweeps.trajectory import SPEEDS, cycle_time, joint_trajectory, tool_position
+
+    t_start = time.time()
+    settings = Settings.from_json(args.config)
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=settings.model_scale)
+    dt = 1.0 / 400.0
+    slow, slow_path = joint_trajectory(robot, SPEEDS["slow"], dt)
+    fast, fast_path = joint_trajectory(robot, SPEEDS["fast"], dt)
+    refs = {"slow": Reference(slow.q, slow.qd, slow.qdd), "fast": Reference(fast.q, fast.qd, fast.qdd)}
+    tau = jax.vmap(lambda a, b, c: dynamics.inverse_dynamics(model, a, b, c))(slow.q, slow.qd, slow.qdd)
+    norm_in, norm_out = normalisation(slow, np.abs(np.asarray(tau)).max(0))
+    gains = default_gains(model, slow.q[0], omega=settings.omega, zeta=settings.zeta)
+    params = LoopParams(gains=gains, kappa=jnp.asarray(settings.kappa))
+    protocols = (proto.QUICK1, proto.QUICK2) if args.quick else (proto.TABLE1, proto.TABLE2)
+    (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
+    chunk = fast.q.shape[0]
+    t_cycle = {"slow": cycle_time(SPEEDS["slow"]), "fast": cycle_time(SPEEDS["fast"])}
+    names = [n for n in args.controllers.split(",") if n]
+    cfgs = _loop_configs(names, args.plant)
+
+    total = 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
+    bar = tqdm(total=total, unit="cycle", disable=args.no_progress, file=sys.stdout)
+    results = {p.name: {} for p in protocols}
+    rfs, t_switch, qlogs, timing = {}, {}, {}, {}
+    for cfg in cfgs:
+        name = cfg.name
+        bar.set_description(name)
+        loop = make_closed_loop(robot, cfg)
+        lw = init_lwpr(settings, norm_in, norm_out) if cfg.controller == "lwpr" else None
+        state0 = loop.init(slow.q[0], jnp.zeros(6), lw)
+        t0 = time.time()
+        compiled = loop.run.lower(model, params, state0, Reference(*(a[:chunk] for a in refs["slow"])))
+        compiled.compile()
+        t_compile = time.time() - t0
+        t0 = time.time()
+        if cfg.controller == "ct":
+            _, rs = proto.run_stage(loop, model, params, state0, refs["slow"], 1, keep=(0,),
+                                    chunk=chunk, progress=bar)
+            st = loop.init(fast.q[0], jnp.zeros(6), None)
+            _, rf = proto.run_stage(loop, model, params, st, refs["fast"], 1, chunk=chunk,
+                                    progress=bar)
+            for p in protocols:
+                results[p.name][name] = {"slow": rs.rms, "fast": rf.rms}
+            qlogs[name] = rs.q_logs[0]
+            sim = t_cycle["slow"] + t_cycle["fast"]
+        else:
+            keep = (0, s1 - 1)
+            state, ra = proto.run_stage(loop, model, params, state0, refs["slow"], s1, keep=keep,
+                                        chunk=chunk, progress=bar)
+            branch = state
+            if s2 > s1:
+                state, rb = proto.run_stage(loop, model, params, state, refs["slow"], s2 - s1,
+                                            chunk=chunk, progress=bar)
+                slow_rms = np.concatenate([ra.rms, rb.rms])
+                slow_rfs = np.concatenate([ra.n_rfs, rb.n_rfs])
+            else:
+                slow_rms, slow_rfs = ra.rms, ra.n_rfs
+            _, fa = proto.run_stage(loop, model, params, branch, refs["fast"], f1, chunk=chunk,
+                                    progress=bar)
+            _, fb = proto.run_stage(loop, model, params, state, refs["fast"], f2, chunk=chunk,
+                                    progress=bar)
+            results[protocols[0].name][name] = {"slow": ra.rms, "fast": fa.rms}
+            results[protocols[1].name][name] = {"slow": slow_rms[:s2], "fast": fb.rms}
+            rfs[name] = np.concatenate([slow_rfs, fb.n_rfs])
+            t_switch[name] = s2 * t_cycle["slow"]
+            qlogs[name + ":initial"] = ra.q_logs[0]
+            qlogs[name + ":trained"] = ra.q_logs[s1 - 1]
+            sim = max(s1, s2) * t_cycle["slow"] + (f1 + f2) * t_cycle["fast"]
+        wall = time.time() - t0
+        timing[name] = dict(compile_s=t_compile, run_s=wall, sim_s=sim, realtime=sim / wall)
+    bar.close()
+
+    os.makedirs(args.out, exist_ok=True)
+    mds = []
+    titles = {"table1": "Table 1: full prior", "table2": "Table 2: gravity-only prior"}
+    rows_all = {}
+    for p in protocols:
+        rows = report.table_rows(p.name, results[p.name], p)
+        rows_all[p.name] = rows
+        mds.append(report.write_table(args.out, p.name, rows, titles[p.name]))
+    if not args.no_figures:
+        curves = {}
+        main = "lwpr-full"
+        if "ct" in qlogs:
+            curves["CT"] = np.asarray(tool_position(robot, qlogs["ct"]))
+        if main + ":initial" in qlogs:
+            curves["LWPR full prior, initial"] = np.asarray(tool_position(robot, qlogs[main + ":initial"]))
+            curves[f"LWPR full prior, {protocols[0].slow_train_s:g} s"] = np.asarray(
+                tool_position(robot, qlogs[main + ":trained"]))
+        report.fig_asterisk(os.path.join(args.out, "fig2_asterisk.png"), slow_path.p, curves,
+                            "Fig. 2: slow asterisk, task space")
+        for p in protocols:
+            lw_curves = {k: v for k, v in results[p.name].items() if k != "ct"}
+            report.fig_learning_curves(os.path.join(args.out, f"learning_curves_{p.name}.png"),
+                                       lw_curves, t_cycle, results[p.name].get("ct"),
+                                       f"Learning curves ({p.name} protocol)")
+        if rfs:
+            report.fig_rfs(os.path.join(args.out, "rfs.png"), rfs, 40 * dt, t_switch,
+                           "RFs over time (slow, then fast at the dotted line)")
+    summary = dict(
+        quick=args.quick, plant=args.plant, settings=settings.to_dict(),
+        protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
+                                eval_cycles=p.eval_cycles()) for p in protocols},
+        gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
+        norm_in=norm_in.tolist(), norm_out=norm_out.tolist(),
+        timing=timing, total_wall_s=time.time() - t_start,
+        rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
+                      for k, r in results[p.name].items()} for p in protocols},
+        final_rfs={k: np.asarray(v[-1]).tolist() for k, v in rfs.items()},
+        machine=dict(python=platform.python_version(), jax=jax.__version__,
+                     cpus=os.cpu_count(), backend=jax.default_backend()),
+        tables=rows_all,
+    )
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return dict(summary, markdown=mds)
+
+
+def print_summary(summary: dict) -> None:
+    """The tables, the key ratios and the runtimes."""
+    for md in summary["markdown"]:
+        print(md)
+    for tname, rows in summary["tables"].items():
+        ct = next((r["avg"] for r in rows if r["row"] == "CT Controller (slow)"), None)
+        for r in rows:
+            if ct and r["controller"] != "ct" and r["trajectory"] == "slow" and r["cycle"] > 0:
+                print(f"{tname}: {r['controller']:<22} {r['row']}: {r['avg']:.3f} deg, "
+                      f"{r['avg'] / ct:.2f} of CT ({ct:.3f} deg)")
+    for name, t in summary["timing"].items():
+        print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
+              f"{t['sim_s']:7.1f} sim-s  {t['realtime']:5.2f}x real time")
+    print(f"total {summary['total_wall_s']:.0f} s")
+
+
+def main(argv=None) -> int:
+    """Console entry point (``jlwpr-paper``)."""
+    args = parse_args(argv)
+    summary = run(args)
+    print_summary(summary)
+    print(f"results in {os.path.abspath(args.out)}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""The protocol of spec `experiment.md` section 6: stages, RMS per cycle, the table rows.
+
+A learner runs the slow asterisk for ``n_slow`` whole cycles, then (carrying the plant state and
+the LWPR model over) the fast one for ``n_fast`` cycles, learning throughout. The RMS joint error
+of every cycle is recorded; a table row "after S s of training" is the cycle in progress at time S,
+i.e. cycle index floor(S / T_cycle) (Table 1: slow 90 s -> cycle 8, [86.4, 97.2] s; fast 45 s ->
+cycle 20, [43.2, 45.36] s; Table 2: slow 150 s -> cycle 13, fast 60 s -> cycle 27) [ours: the
+paper does not say how its times align with cycles]. "initial" is cycle 0. CT runs one cycle of
+each trajectory (no learning: its cycles are alike; the plant starts at rest on the reference).
+
+`run_stage` calls the jitted per-cycle scan from Python (for progress bars and to keep the logs);
+`run_protocol_pure` is the same computation as nested `lax.scan`s returning only the RMS curves,
+a pure function of (model, params, initial state) for `jax.vmap` over hyperparameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sweeps.closed_loop import ClosedLoop, LoopParams, LoopState, Reference
+from sweeps.trajectory import SPEEDS, cycle_time
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """Training times of one table (s)."""
+
+    name: str
+    slow_train_s: float
+    fast_train_s: float
+
+    def eval_cycles(self) -> tuple[int, int]:
+        """Indices of the evaluated slow and fast cycles (module docstring)."""
+        ts, tf = cycle_time(SPEEDS["slow"]), cycle_time(SPEEDS["fast"])
+        return int(math.floor(self.slow_train_s / ts + 1e-9)), int(
+            math.floor(self.fast_train_s / tf + 1e-9)
+        )
+
+    def n_cycles(self) -> tuple[int, int]:
+        """Cycles to run on slow and on fast."""
+        s, f = self.eval_cycles()
+        return s + 1, f + 1
+
+
+TABLE1 = Protocol("table1", 90.0, 45.0)
+TABLE2 = Protocol("table2", 150.0, 60.0)
+QUICK1 = Protocol("table1", 21.6, 4.32)  # --quick: 2 slow + 2 fast training cycles
+QUICK2 = Protocol("table2", 32.4, 6.48)  # --quick: 3 slow + 3 fast training cycles
+
+
+def rms_deg(q, q_ref) -> np.ndarray:
+    """RMS joint error (deg) over the rows, per joint, (n,)."""
+    e = np.rad2deg(np.asarray(q) - np.asarray(q_ref))
+    return np.sqrt(np.mean(e**2, axis=0))
+
+
+class StageResult(NamedTuple):
+    """Per-cycle results of one stage (one trajectory)."""
+
+    rms: np.ndarray  #: (cycles, n) deg.
+    n_rfs: np.ndarray  #: (samples, n_out) RFs per output, every ``rf_every`` steps.
+    q_logs: dict  #: cycle index -> (T, n) joint positions of the kept cycles.
+
+
+def run_stage(
+    loop: ClosedLoop,
+    model,
+    params: LoopParams,
+    state: LoopState,
+    ref: Reference,
+    n_cycles: int,
+    *,
+    keep=(),
+    rf_every: int = 40,
+    chunk: int | None = None,
+    progress=None,
+) -> tuple[LoopState, StageResult]:
+    """Run ``n_cycles`` cycles of ``ref``, keeping the joint logs of the cycles in ``keep``.
+
+    Each cycle is run as jitted scans over ``chunk`` control steps (default: the whole cycle);
+    a common chunk length for the slow and the fast reference (864 steps = one fast cycle = a
+    fifth of a slow one) compiles the loop once for both.
+    """
+    T = ref.q.shape[0]
+    chunk = T if chunk is None else chunk
+    if T % chunk:
+        raise ValueError(f"the cycle ({T} steps) is not a whole number of chunks of {chunk}")
+    pieces = [Reference(*(a[i : i + chunk] for a in ref)) for i in range(0, T, chunk)]
+    rms, rfs, qs = [], [], {}
+    for c in range(n_cycles):
+        logs = []
+        for piece in pieces:
+            state, log = loop.run(model, params, state, piece)
+            logs.append((np.asarray(log.q), np.asarray(log.n_rfs)))
+        q = np.concatenate([a for a, _ in logs])
+        n_rfs = np.concatenate([b for _, b in logs])
+        rms.append(rms_deg(q, ref.q))
+        rfs.append(n_rfs[rf_every - 1 :: rf_every])
+        if c in keep or (c - n_cycles) in keep:
+            qs[c] = q
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(rms=f"{rms[-1].mean():.3f}", rfs=int(rfs[-1][-1].sum()))
+    return state, StageResult(np.stack(rms), np.concatenate(rfs), qs)
+
+
+def run_protocol_pure(
+    loop: ClosedLoop,
+    model,
+    params: LoopParams,
+    state: LoopState,
+    ref_slow: Reference,
+    ref_fast: Reference,
+    n_slow: int,
+    n_fast: int,
+) -> tuple[LoopState, jax.Array, jax.Array]:
+    """The whole protocol as nested scans: (final state, RMS slow (n_slow, n), RMS fast (n_fast, n)).
+
+    Pure and traceable (``n_slow``, ``n_fast`` static): jit/vmap it over ``params`` or the
+    LWPR hyperparameters in ``state.lwpr.params``.
+    """
+
+    def cycles(state, ref, n):
+        def one(s, _):
+            s, log = loop.run(model, params, s, ref)
+            e = jnp.rad2deg(log.q - ref.q)
+            return s, jnp.sqrt(jnp.mean(e**2, axis=0))
+
+        return jax.lax.scan(one, state, None, length=n)
+
+    state, rs = cycles(state, ref_slow, n_slow)
+    state, rf = cycles(state, ref_fast, n_fast)
+    return state, rs, rf

@@ -1,0 +1,195 @@
+"""Outputs of the experiment: the paper's tables (Markdown, CSV, JSON) and figures (PNG).
+
+Table cells are "ours (paper)" in degrees of RMS joint error over one cycle; rows without a paper
+counterpart (LWPR without prior, residual mode, CT on the fast trajectory) show ours only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+PAPER = {
+    "table1": {
+        "Slow, initial": [1.25, 2.26, 1.74, 0.65, 0.75, 0.80, 1.24],
+        "Slow, 90 s": [0.75, 0.94, 0.82, 0.25, 0.38, 0.45, 0.60],
+        "Fast, initial": [0.95, 1.20, 1.05, 0.36, 0.50, 0.65, 0.79],
+        "Fast, 45 s": [0.82, 1.00, 0.93, 0.35, 0.45, 0.52, 0.68],
+        "CT Controller": [1.10, 2.05, 0.95, 0.55, 0.65, 0.62, 0.98],
+    },
+    "table2": {
+        "Slow, initial": [2.57, 4.78, 3.62, 0.95, 0.80, 0.75, 2.25],
+        "Slow, 150 s": [0.80, 0.95, 0.80, 0.22, 0.41, 0.44, 0.91],  # sic: the row's mean is 0.60
+        "Fast, initial": [2.95, 5.27, 4.16, 1.25, 1.00, 0.94, 2.60],
+        "Fast, 60 s": [0.86, 1.10, 0.91, 0.32, 0.48, 0.51, 0.70],
+        "CT Controller": [1.10, 2.05, 0.95, 0.55, 0.65, 0.62, 0.98],
+    },
+}
+#: The learner whose rows the paper reports in each table.
+PAPER_LEARNER = {"table1": "lwpr-full", "table2": "lwpr-gravity"}
+LABELS = {
+    "ct": "CT",
+    "lwpr-full": "LWPR full prior",
+    "lwpr-gravity": "LWPR gravity prior",
+    "lwpr-none": "LWPR no prior",
+    "lwpr-rbd": "LWPR RBD prior",
+    "lwpr-full-residual": "LWPR full prior, residual",
+    "lwpr-gravity-residual": "LWPR gravity prior, residual",
+}
+
+
+def table_rows(table: str, results: dict, protocol) -> list[dict[str, Any]]:
+    """Rows of one table: the paper's learner first, then the other learners, then CT.
+
+    Args:
+      table: ``"table1"`` or ``"table2"``.
+      results: controller name -> {"slow": (cycles, n) RMS, "fast": (cycles, n) RMS}.
+      protocol: the `sweeps.protocol.Protocol` of the table.
+    """
+    s, f = protocol.eval_cycles()
+    stage = [
+        ("Slow, initial", "slow", 0),
+        (f"Slow, {protocol.slow_train_s:g} s", "slow", s),
+        ("Fast, initial", "fast", 0),
+        (f"Fast, {protocol.fast_train_s:g} s", "fast", f),
+    ]
+    paper = PAPER[table]
+    paper_names = list(paper)
+    main = PAPER_LEARNER[table]
+    learners = [main] + [k for k in results if k != main and k != "ct"]
+    rows = []
+    for name in learners:
+        if name not in results:
+            continue
+        for i, (label, traj, c) in enumerate(stage):
+            rms = np.asarray(results[name][traj])[c]
+            pv = paper[paper_names[i]] if name == main else None
+            rows.append(dict(controller=name, row=label, rms=rms.tolist(), avg=float(rms.mean()),
+                             cycle=c, trajectory=traj, paper=pv))
+    if "ct" in results:
+        for traj in ("slow", "fast"):
+            rms = np.asarray(results["ct"][traj])[0]
+            rows.append(dict(controller="ct", row=f"CT Controller ({traj})", rms=rms.tolist(),
+                             avg=float(rms.mean()), cycle=0, trajectory=traj,
+                             paper=paper["CT Controller"] if traj == "slow" else None))
+    return rows
+
+
+def markdown(table: str, rows: list[dict], title: str) -> str:
+    """A Markdown table, cells "ours (paper)"."""
+    n = len(rows[0]["rms"]) if rows else 6
+    head = "| Controller | Stage | " + " | ".join(str(j + 1) for j in range(n)) + " | Avg |"
+    sep = "|" + "---|" * (n + 3)
+    out = [f"**{title}** (RMS joint error, deg; ours (paper))", "", head, sep]
+    for r in rows:
+        vals = r["rms"] + [r["avg"]]
+        if r["paper"] is not None:
+            cells = [f"{v:.2f} ({p:.2f})" for v, p in zip(vals, r["paper"], strict=True)]
+        else:
+            cells = [f"{v:.2f}" for v in vals]
+        label = LABELS.get(r["controller"], r["controller"])
+        out.append(f"| {label} | {r['row']} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def write_table(out_dir: str, table: str, rows: list[dict], title: str) -> str:
+    """Write ``table.md``, ``table.csv`` and ``table.json``; return the Markdown."""
+    os.makedirs(out_dir, exist_ok=True)
+    md = markdown(table, rows, title)
+    with open(os.path.join(out_dir, f"{table}.md"), "w") as f:
+        f.write(md)
+    with open(os.path.join(out_dir, f"{table}.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    n = len(rows[0]["rms"]) if rows else 6
+    with open(os.path.join(out_dir, f"{table}.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["controller", "stage", *[f"j{j + 1}" for j in range(n)], "avg",
+                    *[f"paper_j{j + 1}" for j in range(n)], "paper_avg"])
+        for r in rows:
+            p = r["paper"] if r["paper"] is not None else [""] * (n + 1)
+            w.writerow([r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
+                        f"{r['avg']:.4f}", *p])
+    return md
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig_asterisk(path: str, desired, curves: dict[str, np.ndarray], title: str = "") -> None:
+    """Fig. 2: the task-space asterisk (y-z plane, mm), desired and tracked paths.
+
+    Args:
+      desired: (T, 3) desired tool positions (m); curves: label -> (T, 3) tracked positions.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    d = np.asarray(desired) * 1e3
+    ax.plot(d[:, 1], d[:, 2], "k-", lw=2.5, alpha=0.35, label="desired")
+    styles = ["C3--", "C1-", "C0-", "C2-"]
+    for (label, p), st in zip(curves.items(), styles, strict=False):
+        p = np.asarray(p) * 1e3
+        ax.plot(p[:, 1], p[:, 2], st, lw=1.0, label=label)
+    ax.set_xlabel("y (mm)")
+    ax.set_ylabel("z (mm)")
+    ax.set_aspect("equal")
+    ax.set_title(title or "Asterisk in task space")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def fig_learning_curves(path: str, curves: dict[str, dict], t_cycle: dict[str, float],
+                        ct: dict | None = None, title: str = "") -> None:
+    """Average RMS per cycle against time (slow then fast), one line per controller."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, traj in zip(axes, ("slow", "fast"), strict=True):
+        for name, r in curves.items():
+            rms = np.asarray(r[traj]).mean(1)
+            t = (np.arange(len(rms)) + 1) * t_cycle[traj]
+            ax.plot(t, rms, "o-", ms=3, label=LABELS.get(name, name))
+        if ct is not None:
+            ax.axhline(np.asarray(ct[traj])[0].mean(), color="k", ls="--", label="CT")
+        ax.set_xlabel(f"time on the {traj} trajectory (s)")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_title(f"{traj} asterisk")
+    axes[0].set_ylabel("RMS joint error per cycle, avg (deg)")
+    axes[1].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def fig_rfs(path: str, rfs: dict[str, np.ndarray], dt: float, t_switch: dict[str, float],
+            title: str = "") -> None:
+    """Number of RFs (mean over the 6 outputs) against time; dotted line: slow -> fast."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i, (name, n) in enumerate(rfs.items()):
+        n = np.asarray(n)
+        t = (np.arange(len(n)) + 1) * dt
+        ax.plot(t, n.mean(1), color=f"C{i}", label=LABELS.get(name, name))
+        if name in t_switch:
+            ax.axvline(t_switch[name], color=f"C{i}", ls=":", lw=0.8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("RFs per output (mean over joints)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "Receptive fields")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -1,0 +1,111 @@
+"""The experiment's numeric settings [ours]: gains, LWPR hyperparameters, prior strength.
+
+One `Settings` value holds every overridable number; ``Settings.from_json`` reads the JSON file of
+``python -m sweeps.paper --config FILE`` (a later sweep writes it), e.g.::
+
+    {"omega": 5.0, "zeta": 1.0, "kappa": 1.0,
+     "lwpr": {"init_D": 0.5, "w_gen": 0.1, "init_alpha": 10.0}, "capacity": 256}
+
+LWPR inputs are normalised by the typical range of (q, qd, qdd) on the slow task (``norm_in``:
+the peak-to-peak range of q, the peak |qd| and the peak |qdd| of the slow asterisk, floored at
+0.05 rad, 0.1 rad/s and 1 rad/s^2) and outputs by the slow task's peak |tau| (``norm_out``), so
+init_D is in units of those ranges (the reference default 25 I in raw units is far too narrow
+for 18-D). Diagonal metric (``diag_only``), the reference's metric learning rule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+import jlwpr
+
+LWPR_DEFAULTS: dict[str, Any] = dict(
+    init_D=0.5,  # normalised units: an RF spans about 2 / sqrt(init_D) task ranges
+    init_alpha=10.0,
+    w_gen=0.1,
+    w_prune=0.95,
+    penalty=1e-6,
+    init_lambda=0.999,
+    final_lambda=0.99999,
+    tau_lambda=0.9999,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Overridable numbers of the experiment (defaults are ours; module docstring).
+
+    Attributes:
+      omega, zeta: PD natural frequency (rad/s) and damping ratio (`sweeps.control`).
+      kappa: pseudo-count of the prior's Taylor model in a new RF.
+      capacity: RF slots per output.
+      active_size: RFs visited per update/prediction (top-k of the activations).
+      max_reg: PLS directions per RF.
+      lwpr: LWPR hyperparameters by the reference's names (`jlwpr.init`), without norm_in/out.
+      model_scale: the controller's model is `dynamics.perturb(robot, scale=model_scale)`.
+    """
+
+    omega: float = 5.0
+    zeta: float = 1.0
+    kappa: float = 1.0
+    capacity: int = 160
+    active_size: int = 8
+    max_reg: int = 2
+    lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
+    model_scale: float = 1.1
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Settings:
+        """Defaults updated by ``d`` (``lwpr`` is merged key by key)."""
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown settings: {sorted(unknown)}")
+        lw = {**LWPR_DEFAULTS, **d.pop("lwpr", {})}
+        return cls(lwpr=lw, **d)
+
+    @classmethod
+    def from_json(cls, path: str | None) -> Settings:
+        """Read a JSON file of overrides (None: the defaults)."""
+        if path is None:
+            return cls()
+        with open(path) as f:
+            return cls.from_dict(json.load(f))
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable fields."""
+        return dataclasses.asdict(self)
+
+
+def normalisation(traj, tau_peak) -> tuple[np.ndarray, np.ndarray]:
+    """(norm_in (3n,), norm_out (n,)) from the slow task (module docstring)."""
+    q, qd, qdd = (np.asarray(a) for a in (traj.q, traj.qd, traj.qdd))
+    norm_in = np.concatenate(
+        [
+            np.maximum(np.ptp(q, 0), 0.05),
+            np.maximum(np.abs(qd).max(0), 0.1),
+            np.maximum(np.abs(qdd).max(0), 1.0),
+        ]
+    )
+    norm_out = np.maximum(np.asarray(tau_peak), 0.1)
+    return norm_in, norm_out
+
+
+def init_lwpr(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPRState:
+    """An empty LWPR model for (q, qd, qdd) -> tau with the settings' hyperparameters."""
+    return jlwpr.init(
+        3 * n,
+        n,
+        capacity=settings.capacity,
+        active_size=settings.active_size,
+        max_reg=settings.max_reg,
+        diag_only=True,
+        norm_in=jnp.asarray(norm_in),
+        norm_out=jnp.asarray(norm_out),
+        **settings.lwpr,
+    )

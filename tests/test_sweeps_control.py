@@ -1,0 +1,54 @@
+"""CT baseline in the closed loop (spec `experiment.md` section 5)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dynamics
+from sweeps import control
+from sweeps import trajectory as tr
+from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
+from sweeps.protocol import rms_deg
+
+#: CT with the default model (+10 %) on the brax plant, one slow cycle (deg), as in the README.
+CT_SLOW_BRAX = [1.152, 1.823, 1.258, 0.828, 0.679, 0.552]
+
+
+@pytest.fixture(scope="module")
+def slow():
+    robot = dynamics.puma560()
+    traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["slow"], 1.0 / 400.0)
+    return robot, traj
+
+
+def _ct(robot, model, traj, plant, n=None):
+    n = traj.q.shape[0] if n is None else n
+    ref = Reference(traj.q[:n], traj.qd[:n], traj.qdd[:n])
+    loop = make_closed_loop(robot, LoopConfig(controller="ct", plant=plant))
+    params = LoopParams(control.default_gains(model, traj.q[0]), jnp.asarray(1.0))
+    _, log = loop.run(model, params, loop.init(traj.q[0], jnp.zeros(6)), ref)
+    return rms_deg(log.q, ref.q), log
+
+
+def test_gains_are_scaled_by_the_mass_matrix(slow):
+    robot, traj = slow
+    g = control.default_gains(robot, traj.q[0], omega=5.0, zeta=1.0)
+    m = np.diag(np.asarray(dynamics.mass_matrix(robot, traj.q[0])))
+    np.testing.assert_allclose(np.asarray(g.kp), 25.0 * m)
+    np.testing.assert_allclose(np.asarray(g.kd), 10.0 * m)
+
+
+def test_ct_exact_model_without_friction_tracks(slow):
+    robot, traj = slow
+    ideal = robot._replace(B=jnp.zeros_like(robot.B), Tc=jnp.zeros_like(robot.Tc))
+    rms, _ = _ct(ideal, ideal, traj, "native", n=540)  # one ray, out and back
+    assert rms.max() < 2e-3  # deg: only the zero-order hold remains
+
+
+def test_ct_perturbed_model_error_regression(slow):
+    robot, traj = slow
+    model = dynamics.perturb(robot, scale=1.1)
+    rms, log = _ct(robot, model, traj, "brax")
+    np.testing.assert_allclose(rms, CT_SLOW_BRAX, rtol=0.1, atol=0.05)
+    assert rms.mean() == pytest.approx(np.mean(CT_SLOW_BRAX), rel=0.05)
+    assert np.all(np.isfinite(np.asarray(log.u)))
