@@ -73,6 +73,17 @@ def activations(
     return jnp.where(active, w, zero), jnp.where(active, dw, zero), jnp.where(active, ddw, zero), dx
 
 
+def _row_cumsum(m: jax.Array) -> jax.Array:
+    """Inclusive cumsum along the rows of an (O, K) mask, as one flat 1-D cumsum (a batched
+    cumsum is lowered to a slow reduce-window on CPU)."""
+    O, K = m.shape
+    c = jnp.cumsum(m.reshape(-1).astype(jnp.int32)).reshape(O, K)
+    if O == 1:
+        return c
+    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), c[:-1, -1]])
+    return c - start[:, None]
+
+
 def select_active(
     w: jax.Array, size: int, thresh: jax.Array | float
 ) -> tuple[jax.Array, jax.Array]:
@@ -102,6 +113,7 @@ def select_active(
     sel = above & ~top
     rest = ~sel & ~top
     n_sel = jnp.sum(sel, axis=1, dtype=jnp.int32)
+    cs_sel, cs_rest = _row_cumsum(sel), _row_cumsum(rest)
     pos = jnp.where(
         is_max,
         0,
@@ -110,8 +122,8 @@ def select_active(
             1,
             jnp.where(
                 sel,
-                1 + jnp.cumsum(sel, axis=1, dtype=jnp.int32),
-                1 + n_sel[:, None] + jnp.cumsum(rest, axis=1, dtype=jnp.int32),
+                1 + cs_sel,
+                1 + n_sel[:, None] + cs_rest,
             ),
         ),
     )

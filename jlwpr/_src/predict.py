@@ -114,7 +114,8 @@ def predict(
 
     Args:
       state: the model.
-      x: (n_in,) or (B, n_in) raw inputs (a batch is vmapped).
+      x: (n_in,) or (B, n_in) raw inputs (a batch is mapped sequentially; ``jax.vmap`` works
+        too).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
       conf: also return the confidence bounds (spec §4).
       dense: always visit all K_max RFs (otherwise an active set of ``active_size`` RFs,
@@ -131,7 +132,8 @@ def predict(
     if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
         raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")
     fn = functools.partial(_predict_one, state, cutoff=cutoff, dense=dense)
-    yp, cf, wm = jax.vmap(fn)(x) if x.ndim == 2 else fn(x)
+    # a batch is a sequential lax.map, so that each query keeps its cheap active-set branch
+    yp, cf, wm = jax.lax.map(fn, x) if x.ndim == 2 else fn(x)
     out = (yp,)
     if conf:
         out += (cf,)
