@@ -8,12 +8,28 @@ creating a robot (this package never flips it for you).
 from dynamics.friction import friction
 from dynamics.kinematics import fkine, link_frames
 from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
+from dynamics.plant import (
+    NativeState,
+    Plant,
+    brax_plant,
+    brax_system,
+    coulomb,
+    native_plant,
+    rollout,
+)
 from dynamics.priors import PRIOR_KINDS, make_prior, split_x
 from dynamics.rnea import rnea
 from dynamics.robot import Robot, armature, friction_coefficients, perturb, puma560
 from dynamics.streams import sum_of_sines_stream
 
 __all__ = [
+    "NativeState",
+    "Plant",
+    "brax_plant",
+    "brax_system",
+    "coulomb",
+    "native_plant",
+    "rollout",
     "PRIOR_KINDS",
     "make_prior",
     "split_x",
