@@ -24,6 +24,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m sweeps.paper", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="shortened protocol (slow 21.6/32.4 s, fast 4.32/6.48 s of training)")
+    p.add_argument("--smoke", action="store_true",
+                   help="a minimal protocol for tests (1 slow + 1 fast training cycle)")
     p.add_argument("--plant", choices=("brax", "native"), default="brax")
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
@@ -75,7 +77,8 @@ def run(args) -> dict:
     norm_in, norm_out = normalisation(slow, np.abs(np.asarray(tau)).max(0))
     gains = default_gains(model, slow.q[0], omega=settings.omega, zeta=settings.zeta)
     params = LoopParams(gains=gains, kappa=jnp.asarray(settings.kappa))
-    protocols = (proto.QUICK1, proto.QUICK2) if args.quick else (proto.TABLE1, proto.TABLE2)
+    kind = "smoke" if args.smoke else "quick" if args.quick else "full"
+    protocols = proto.PROTOCOLS[kind]
     (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
     chunk = fast.q.shape[0]
     t_cycle = {"slow": cycle_time(SPEEDS["slow"]), "fast": cycle_time(SPEEDS["fast"])}
@@ -162,7 +165,7 @@ def run(args) -> dict:
             report.fig_rfs(os.path.join(args.out, "rfs.png"), rfs, 40 * dt, t_switch,
                            "RFs over time (slow, then fast at the dotted line)")
     summary = dict(
-        quick=args.quick, plant=args.plant, settings=settings.to_dict(),
+        protocol=kind, plant=args.plant, settings=settings.to_dict(),
         protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
                                 eval_cycles=p.eval_cycles()) for p in protocols},
         gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),

@@ -52,6 +52,9 @@ TABLE1 = Protocol("table1", 90.0, 45.0)
 TABLE2 = Protocol("table2", 150.0, 60.0)
 QUICK1 = Protocol("table1", 21.6, 4.32)  # --quick: 2 slow + 2 fast training cycles
 QUICK2 = Protocol("table2", 32.4, 6.48)  # --quick: 3 slow + 3 fast training cycles
+SMOKE1 = Protocol("table1", 10.8, 2.16)  # --smoke (tests): 1 slow + 1 fast training cycle
+SMOKE2 = Protocol("table2", 10.8, 2.16)
+PROTOCOLS = {"full": (TABLE1, TABLE2), "quick": (QUICK1, QUICK2), "smoke": (SMOKE1, SMOKE2)}
 
 
 def rms_deg(q, q_ref) -> np.ndarray:

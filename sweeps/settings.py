@@ -25,7 +25,9 @@ import numpy as np
 import jlwpr
 
 LWPR_DEFAULTS: dict[str, Any] = dict(
-    init_D=0.5,  # normalised units: an RF spans about 2 / sqrt(init_D) task ranges
+    # normalised units, per block (q, qd, qdd): an RF spans about 2 / sqrt(D) task ranges; narrow
+    # in qd so that an RF rarely straddles a velocity reversal (the Coulomb step)
+    init_D=(2.0, 20.0, 0.05),
     init_alpha=10.0,
     w_gen=0.1,
     w_prune=0.95,
@@ -53,7 +55,7 @@ class Settings:
     omega: float = 5.0
     zeta: float = 1.0
     kappa: float = 1.0
-    capacity: int = 160
+    capacity: int = 500
     active_size: int = 8
     max_reg: int = 2
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
@@ -96,8 +98,22 @@ def normalisation(traj, tau_peak) -> tuple[np.ndarray, np.ndarray]:
     return norm_in, norm_out
 
 
+def expand_init_D(init_D, n: int = 6) -> np.ndarray:
+    """init_D as (3n,): a scalar, three per-block values (q, qd, qdd) or 3n values."""
+    d = np.asarray(init_D, dtype=np.float64)
+    if d.ndim == 0:
+        return np.full(3 * n, float(d))
+    if d.shape == (3,):
+        return np.repeat(d, n)
+    if d.shape == (3 * n,):
+        return d
+    raise ValueError(f"init_D must be a scalar, 3 block values or {3 * n} values, got {d.shape}")
+
+
 def init_lwpr(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPRState:
     """An empty LWPR model for (q, qd, qdd) -> tau with the settings' hyperparameters."""
+    hyper = dict(settings.lwpr)
+    hyper["init_D"] = expand_init_D(hyper["init_D"], n)
     return jlwpr.init(
         3 * n,
         n,
@@ -107,5 +123,5 @@ def init_lwpr(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPRSt
         diag_only=True,
         norm_in=jnp.asarray(norm_in),
         norm_out=jnp.asarray(norm_out),
-        **settings.lwpr,
+        **hyper,
     )
