@@ -17,10 +17,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import add_prune, kernels
 from .predict import _predict_one
-from .state import LWPRState, layout
+from .state import LWPRState
 from .update import update_impl
 
 Prior = Callable[[jax.Array], jax.Array]
@@ -32,7 +33,8 @@ class PriorLearner(NamedTuple):
     """LWPR with a prior, as pure functions over an `LWPRState` (cf. optax's transformations).
 
     ``predict(state, x, cutoff=0.0) -> (y, state)``, ``update(state, x, y) -> (state, yp)`` and
-    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently.
+    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently. They compile
+    once per prior function (it is static); the state and kappa are traced.
     """
 
     predict: Callable[..., tuple[jax.Array, LWPRState]]
@@ -153,46 +155,61 @@ def prior_learner(
     if prior is not None and not callable(prior):
         raise ValueError("prior must be a callable x -> y or None")
     if not isinstance(kappa, jax.core.Tracer):
-        k = jnp.asarray(kappa)
-        if k.ndim != 0 or not bool(jnp.isfinite(k)) or float(k) <= 0:
+        k = np.asarray(kappa)
+        if k.ndim != 0 or not np.isfinite(k) or float(k) <= 0:
             raise ValueError(f"kappa must be a positive finite scalar, got {kappa}")
 
+    static = dict(prior=prior, mode=mode, jacobian=jacobian)
+
     def predict(state: LWPRState, x: Any, cutoff: Any = 0.0) -> tuple[jax.Array, LWPRState]:
-        x = _as_input(state, x)
-        if prior is not None and mode == "taylor":
-            state = create_from_prior(
-                state, x, prior, kappa, jacobian, allow=jnp.all(jnp.isfinite(x))
-            )
-        y = _predict_one(state, x, cutoff, False)[0]
-        if prior is not None and mode == "residual":
-            y = y + _prior_value(prior, x, state.config.n_out)
-        return y, state
+        return _predict(state, x, cutoff, kappa, **static)
 
     def update(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]:
-        x = _as_input(state, x)
-        y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
-        if prior is None:
-            return update_impl(state, x, y)
-        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
-        if mode == "taylor":
-            state = create_from_prior(state, x, prior, kappa, jacobian, allow=finite)
-            return update_impl(state, x, y)
-        mean = _prior_value(prior, jnp.where(finite, x, 0.0), state.config.n_out)
-        state, yp = update_impl(state, x, y - mean)
-        return state, yp + mean
+        return _update(state, x, y, kappa, **static)
 
     def fit(state: LWPRState, X: Any, Y: Any) -> tuple[LWPRState, jax.Array]:
-        dt = state.params.w_gen.dtype
-        X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
-        if Y.ndim == 1:
-            Y = Y[:, None]
-        return jax.lax.scan(lambda s, xy: update(s, *xy), state, (X, Y))
+        return _fit(state, X, Y, kappa, **static)
 
-    return PriorLearner(
-        predict=jax.jit(predict),
-        update=jax.jit(update),
-        fit=jax.jit(fit),
-        prior=prior,
-        mode=mode,
-    )
+    return PriorLearner(predict=predict, update=update, fit=fit, prior=prior, mode=mode)
 
+
+# The prior, the mode and the Jacobian are static (one compilation per prior function); kappa and
+# everything in the state are traced, so learners that differ only in them share a compilation.
+_STATIC = ("prior", "mode", "jacobian")
+
+
+def _predict_impl(state, x, cutoff, kappa, *, prior, mode, jacobian):
+    x = _as_input(state, x)
+    if prior is not None and mode == "taylor":
+        state = create_from_prior(state, x, prior, kappa, jacobian, allow=jnp.all(jnp.isfinite(x)))
+    y = _predict_one(state, x, cutoff, False)[0]
+    if prior is not None and mode == "residual":
+        y = y + _prior_value(prior, x, state.config.n_out)
+    return y, state
+
+
+def _update_impl(state, x, y, kappa, *, prior, mode, jacobian):
+    x = _as_input(state, x)
+    y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
+    if prior is None:
+        return update_impl(state, x, y)
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    if mode == "taylor":
+        state = create_from_prior(state, x, prior, kappa, jacobian, allow=finite)
+        return update_impl(state, x, y)
+    mean = _prior_value(prior, jnp.where(finite, x, 0.0), state.config.n_out)
+    state, yp = update_impl(state, x, y - mean)
+    return state, yp + mean
+
+
+def _fit_impl(state, X, Y, kappa, **static):
+    dt = state.params.w_gen.dtype
+    X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    return jax.lax.scan(lambda s, xy: _update_impl(s, *xy, kappa, **static), state, (X, Y))
+
+
+_predict = jax.jit(_predict_impl, static_argnames=_STATIC)
+_update = jax.jit(_update_impl, static_argnames=_STATIC)
+_fit = jax.jit(_fit_impl, static_argnames=_STATIC)
