@@ -1,6 +1,7 @@
-"""3-vectors as tuples of scalars, with constant folding of exact zeros and ones.
+"""3-vectors and 3x3 matrices as tuples of scalars, with constant folding of exact zeros and ones.
 
-The RNEA is written on scalars rather than on small matrices: under `jax.vmap` every operation is
+The RNEA (`dynamics.rnea`) and the articulated-body algorithm (`dynamics.aba`) are written on
+scalars rather than on small matrices: under `jax.vmap` every operation is
 then an elementwise op on a batch, which XLA fuses well, whereas batched 3x3 products lower to slow
 small-matrix kernels on CPU (spec `puma560.md` section 3: 2.6 us against 8.5-21 us per Jacobian).
 
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 Vec = tuple  # (x, y, z) of scalars
+Mat = tuple  # ((m00, m01, m02), (m10, m11, m12), (m20, m21, m22)), rows of scalars (or lists)
 
 
 def constant(x, snap: bool = False):
@@ -86,9 +88,50 @@ def cross(a: Vec, b: Vec) -> Vec:
     )
 
 
-def matvec(m, v: Vec) -> Vec:
-    """m: 3x3 nested (lists of) scalars, v: Vec."""
+def matvec(m: Mat, v: Vec) -> Vec:
+    """m v; m: 3x3 nested (lists of) scalars, v: Vec."""
     return tuple(add(mul(m[i][0], v[0]), mul(m[i][1], v[1]), mul(m[i][2], v[2])) for i in range(3))
+
+
+def neg(a):
+    return 0.0 if _is(a, 0.0) else -a
+
+
+def dot(a: Vec, b: Vec):
+    return add(*(mul(x, y) for x, y in zip(a, b, strict=True)))
+
+
+def matmul(a: Mat, b: Mat) -> Mat:
+    """a b for 3x3 matrices."""
+    return tuple(
+        tuple(add(*(mul(a[i][k], b[k][j]) for k in range(3))) for j in range(3)) for i in range(3)
+    )
+
+
+def transpose(a: Mat) -> Mat:
+    return tuple(tuple(a[j][i] for j in range(3)) for i in range(3))
+
+
+def madd(a: Mat, b: Mat) -> Mat:
+    return tuple(tuple(add(a[i][j], b[i][j]) for j in range(3)) for i in range(3))
+
+
+def msub(a: Mat, b: Mat) -> Mat:
+    return tuple(tuple(sub(a[i][j], b[i][j]) for j in range(3)) for i in range(3))
+
+
+def mscale(s, a: Mat) -> Mat:
+    return tuple(tuple(mul(s, x) for x in row) for row in a)
+
+
+def skew(p: Vec) -> Mat:
+    """The cross-product matrix: skew(p) v = p x v."""
+    return ((0.0, neg(p[2]), p[1]), (p[2], 0.0, neg(p[0])), (neg(p[1]), p[0], 0.0))
+
+
+def outer(a: Vec, b: Vec, s=1.0) -> Mat:
+    """s a b^T, each entry as (a_i b_j) s."""
+    return tuple(tuple(mul(mul(a[i], b[j]), s) for j in range(3)) for i in range(3))
 
 
 def rot(c, v: Vec) -> Vec:

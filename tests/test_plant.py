@@ -17,6 +17,7 @@ import pytest  # noqa: E402
 import dynamics  # noqa: E402
 from dynamics import mjcf  # noqa: E402
 from dynamics import plant as plants  # noqa: E402
+from dynamics.aba import aba  # noqa: E402
 
 DT = 5e-4
 
@@ -90,12 +91,12 @@ def test_native_aba_equals_forward_dynamics():
         for k, r in robots.items()
     }
     # robot traced (one compile for all robots), and robot closed over (zeros folded at trace time)
-    traced = jax.jit(jax.vmap(plants._aba, in_axes=(None, 0, 0, 0)))
+    traced = jax.jit(jax.vmap(aba, in_axes=(None, 0, 0, 0)))
     for k, r in robots.items():
         err = np.abs(np.asarray(traced(r, q, qd, tau)) - np.asarray(ref[k])).max()
         assert err < 1e-10, (k, err)  # measured ~3e-13 rad/s^2 (|qdd| up to ~600)
     nominal = robots["nominal"]
-    closed = jax.jit(jax.vmap(lambda q, qd, t: plants._aba(nominal, q, qd, t)))
+    closed = jax.jit(jax.vmap(lambda q, qd, t: aba(nominal, q, qd, t)))
     err = np.abs(np.asarray(closed(q, qd, tau)) - np.asarray(ref["nominal"])).max()
     assert err < 1e-10, err
 
