@@ -25,6 +25,8 @@ def constant(x, snap: bool = False):
     """``x`` as nested Python floats if it is concrete, else unchanged (a tracer).
 
     With ``snap``, values within 1e-15 of 0 or +-1 become exact (cos(pi/2) = 6e-17 becomes 0).
+    Derive constants with numpy, not jnp: inside a trace (jit, make_jaxpr), jnp ops on concrete
+    arrays are staged out and return tracers, which are then not folded.
     """
     if isinstance(x, jax.core.Tracer):
         return x
