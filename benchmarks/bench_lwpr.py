@@ -22,6 +22,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+if "--single-thread" in sys.argv:  # must precede the first import of jax
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # the dynamics oracle needs float64 (benchmark only)
@@ -223,7 +229,7 @@ def bench_puma(n_train: int, quick: bool, capacity: int, max_reg: int, active_si
     out["predict1_per_call_per_s"] = k / (time.perf_counter() - t0)
 
     # vmapped learners (one output each, different init_D), shorter stream
-    mv = 2000 if quick else 5000
+    mv = 2000
     for B in (8, 64):
         ps = [
             jlwpr.make_params(
@@ -266,9 +272,12 @@ def main(argv=None):
     ap.add_argument("--n-train", type=int, default=None)
     ap.add_argument("--capacity", type=int, default=1024)
     ap.add_argument("--max-reg", type=int, default=4)
-    ap.add_argument("--active-size", type=int, default=48)
+    ap.add_argument("--active-size", type=int, default=32)
     ap.add_argument("--skip-cross", action="store_true")
     ap.add_argument("--skip-puma", action="store_true")
+    ap.add_argument(
+        "--single-thread", action="store_true", help="single-threaded XLA CPU (shared machines)"
+    )
     a = ap.parse_args(argv)
     n_train = a.n_train or (10_000 if a.quick else 50_000)
     res = dict(
@@ -279,6 +288,8 @@ def main(argv=None):
             backend=jax.default_backend(),
         ),
         quick=a.quick,
+        single_thread=a.single_thread,
+        load_average_before=os.getloadavg(),
     )
     if not a.skip_cross:
         res["cross_B"] = bench_cross(a.quick)
@@ -286,6 +297,7 @@ def main(argv=None):
     if not a.skip_puma:
         res["puma18"] = bench_puma(n_train, a.quick, a.capacity, a.max_reg, a.active_size)
         print(json.dumps({"puma18": res["puma18"]}, indent=1))
+    res["load_average_after"] = os.getloadavg()
     with open(a.out, "w") as f:
         json.dump(res, f, indent=1)
     print("wrote", a.out)

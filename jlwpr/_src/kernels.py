@@ -47,6 +47,38 @@ def kernel(q: jax.Array, kind: str) -> tuple[jax.Array, jax.Array, jax.Array]:
     return w, jnp.where(inside, -0.5 * a, zero), jnp.where(inside, 0.125 + zero, zero)
 
 
+def distances(
+    c: jax.Array, D: jax.Array, active: jax.Array, x: jax.Array, diag_only: bool
+) -> jax.Array:
+    """q = (x̂ − c)ᵀ D (x̂ − c) of all K slots of one output; +inf for inactive slots.
+
+    Args:
+      c: (K, N) centres; D: (K, N) or (K, N, N) metrics; active: (K,) mask; x: (N,) input x̂.
+
+    Returns:
+      (K,) distances.
+    """
+    dx = x[None, :] - c
+    if diag_only:
+        # an unrolled sum over the N columns: one elementwise loop fusion (a reduce here gets
+        # lowered to a slow library call on CPU)
+        t = D * dx * dx
+        q = t[:, 0]
+        for n in range(1, t.shape[1]):
+            q = q + t[:, n]
+    else:
+        q = jax.vmap(lambda d, v: distance(d, v, diag_only))(D, dx)
+    return jnp.where(active, q, jnp.inf)
+
+
+def q_threshold(thresh: jax.Array | float, kind: str) -> jax.Array:
+    """The distance below which w(q) > thresh (w is decreasing in q): −2 log t or 4(1 − √t)."""
+    t = jnp.asarray(thresh)
+    if kind == "gaussian":
+        return jnp.where(t > 0, -2.0 * jnp.log(jnp.where(t > 0, t, 1.0)), jnp.inf)
+    return jnp.where(t > 0, 4.0 * (1.0 - jnp.sqrt(jnp.maximum(t, 0.0))), 4.0)
+
+
 def activations(
     c: jax.Array, D: jax.Array, active: jax.Array, x: jax.Array, diag_only: bool, kind: str
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -114,23 +146,16 @@ def select_active(
     rest = ~sel & ~top
     n_sel = jnp.sum(sel, axis=1, dtype=jnp.int32)
     cs_sel, cs_rest = _row_cumsum(sel), _row_cumsum(rest)
-    pos = jnp.where(
-        is_max,
-        0,
-        jnp.where(
-            is_sec,
-            1,
-            jnp.where(
-                sel,
-                1 + cs_sel,
-                1 + n_sel[:, None] + cs_rest,
-            ),
-        ),
-    )
-    rows = jnp.broadcast_to(jnp.arange(O, dtype=jnp.int32)[:, None], (O, K))
-    idx = (
-        jnp.zeros((O, size), jnp.int32)
-        .at[rows, pos]
-        .set(jnp.broadcast_to(ar, (O, K)), mode="drop", unique_indices=True)
-    )
+    # the t-th "other" slot (t = 0 .. size-3): the (t+1)-th selected one if t < n_sel, else the
+    # (t - n_sel + 1)-th remaining one; cumsums are non-decreasing, so a binary search finds it
+    t = jnp.broadcast_to(jnp.arange(size - 2, dtype=jnp.int32), (O, size - 2))
+    use_sel = t < n_sel[:, None]
+
+    def search(cs: jax.Array, q: jax.Array) -> jax.Array:
+        return jnp.searchsorted(cs, q, side="left", method="scan_unrolled").astype(jnp.int32)
+
+    i_a = jax.vmap(search)(cs_sel, t + 1)
+    i_b = jax.vmap(search)(cs_rest, t - n_sel[:, None] + 1)
+    others = jnp.minimum(jnp.where(use_sel, i_a, i_b), K - 1)
+    idx = jnp.concatenate([i_max[:, None], i_sec[:, None], others], axis=1)
     return idx, jnp.sum(above, axis=1, dtype=jnp.int32)

@@ -69,26 +69,35 @@ def predict_store(
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
     view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
-    w, _, _, _ = jax.vmap(
-        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
-    )(view.c, view.D, view.active)
+    q = jax.vmap(lambda c, D, a: kernels.distances(c, D, a, x, cfg.diag_only))(
+        view.c, view.D, view.active
+    )
+    live = jnp.isfinite(q)
+
+    def weights(qq: jax.Array, ok: jax.Array) -> jax.Array:
+        return jnp.where(ok, kernels.kernel(jnp.where(ok, qq, 0.0), cfg.kernel)[0], 0.0)
+
+    qmin = jnp.min(q, 1)
+    w_max = weights(qmin, jnp.isfinite(qmin))
 
     def all_rfs(_: Any) -> tuple[jax.Array, jax.Array]:
         flat = jax.tree_util.tree_map(lambda a: a.reshape((O * K,) + a.shape[2:]), view)
-        return _combine(cfg, flat, w.reshape(-1), x, cutoff, O, K)
+        return _combine(cfg, flat, weights(q, live).reshape(-1), x, cutoff, O, K)
 
     if dense or A >= K:
         yp, conf = all_rfs(None)
-        return yp, conf, jnp.max(w, 1)
-    idx, n_above = kernels.select_active(w, A, cutoff)
+        return yp, conf, w_max
+    score = jnp.where(live, -q, -jnp.finfo(q.dtype).max)
+    idx, n_above = kernels.select_active(score, A, -kernels.q_threshold(cutoff, cfg.kernel))
 
     def active_set(_: Any) -> tuple[jax.Array, jax.Array]:
         g = (idx + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
         sub = lay.unpack(take_rows(store, g))
-        return _combine(cfg, sub, jnp.take_along_axis(w, idx, 1).reshape(-1), x, cutoff, O, A)
+        qs = jnp.take_along_axis(q, idx, 1).reshape(-1)
+        return _combine(cfg, sub, weights(qs, jnp.isfinite(qs)), x, cutoff, O, A)
 
     yp, conf = jax.lax.cond(jnp.any(n_above > A), all_rfs, active_set, None)
-    return yp, conf, jnp.max(w, 1)
+    return yp, conf, w_max
 
 
 def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool):

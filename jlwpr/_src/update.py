@@ -42,17 +42,21 @@ def update_store(
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
     view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, -1), store))
-    w, dw, ddw, _ = jax.vmap(
-        lambda c, D, a: kernels.activations(c, D, a, x, cfg.diag_only, cfg.kernel)
-    )(view.c, view.D, view.active)
-    idx, n_above = kernels.select_active(w, A, 0.001)  # (O, A); max and 2nd max first
-    wk = jnp.take_along_axis(w, idx, 1)
+    # select on the distances (w is decreasing in q): the exponentials are needed only for the
+    # active set
+    q = jax.vmap(lambda c, D, a: kernels.distances(c, D, a, x, cfg.diag_only))(
+        view.c, view.D, view.active
+    )
+    score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
+    idx, n_above = kernels.select_active(score, A, -kernels.q_threshold(0.001, cfg.kernel))
     base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
-    g = (idx.astype(jnp.int32) + base).reshape(-1)
+    g = (idx + base).reshape(-1)
     sub = lay.unpack(take_rows(store, g))
-    wf = wk.reshape(-1)
-    dwf = jnp.take_along_axis(dw, idx, 1).reshape(-1)
-    ddwf = jnp.take_along_axis(ddw, idx, 1).reshape(-1)
+    qf = jnp.take_along_axis(q, idx, 1).reshape(-1)
+    live = jnp.isfinite(qf)
+    wf, dwf, ddwf = kernels.kernel(jnp.where(live, qf, 0.0), cfg.kernel)
+    wf, dwf, ddwf = (jnp.where(live, a, 0.0) for a in (wf, dwf, ddwf))
+    wk = wf.reshape(O, A)
     yf = jnp.repeat(y, A)
     new, yp_rf = jax.vmap(lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c))(
         sub, yf, wf, dwf, ddwf
