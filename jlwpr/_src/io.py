@@ -22,9 +22,8 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
       path: file name (``.npz`` is appended by numpy if missing).
       state: the model (possibly with leading batch axes on its leaves).
 
-    Raises:
-      ValueError: if the model uses a custom ``metric_optimizer`` (not serialisable; pass it
-        again to :func:`load`, which then expects the same state structure).
+    A custom ``metric_optimizer`` (a Python callable) is not stored: the file records that one
+    was used, and :func:`load` then needs it again.
     """
     cfg = state.config
     leaves, treedef = jax.tree_util.tree_flatten(state)
