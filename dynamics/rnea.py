@@ -40,8 +40,9 @@ def rnea_rigid(robot: Robot, q, qd, qdd, gravity=None) -> jax.Array:
     g = v.constant(robot.gravity if gravity is None else gravity)
     a, d, offset = v.constant(robot.a), v.constant(robot.d), v.constant(robot.offset)
     m, r, inertia = v.constant(robot.m), v.constant(robot.r), v.constant(robot.I)
-    alpha = robot.alpha if isinstance(robot.alpha, jax.core.Tracer) else np.asarray(robot.alpha)
-    cos_a, sin_a = v.constant(jnp.cos(alpha), snap=True), v.constant(jnp.sin(alpha), snap=True)
+    cos_sin = jnp if isinstance(robot.alpha, jax.core.Tracer) else np  # see `_vec.constant`
+    cos_a = v.constant(cos_sin.cos(robot.alpha), snap=True)
+    sin_a = v.constant(cos_sin.sin(robot.alpha), snap=True)
     rots, pstar = [], []
     for i in range(n):
         theta = v.add(q[i], offset[i])
