@@ -27,7 +27,7 @@ import jlwpr
 LWPR_DEFAULTS: dict[str, Any] = dict(
     # normalised units, per block (q, qd, qdd): an RF spans about 2 / sqrt(D) task ranges; narrow
     # in qd so that an RF rarely straddles a velocity reversal (the Coulomb step)
-    init_D=(2.0, 20.0, 0.05),
+    init_D=(2.0, 50.0, 0.5),
     init_alpha=10.0,
     w_gen=0.1,
     w_prune=0.95,
@@ -55,7 +55,7 @@ class Settings:
     omega: float = 5.0
     zeta: float = 1.0
     kappa: float = 1.0
-    capacity: int = 500
+    capacity: int = 400
     active_size: int = 8
     max_reg: int = 2
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
