@@ -8,9 +8,17 @@ One `Settings` value holds every overridable number; ``Settings.from_json`` read
 
 LWPR inputs are normalised by the typical range of (q, qd, qdd) on the slow task (``norm_in``:
 the peak-to-peak range of q, the peak |qd| and the peak |qdd| of the slow asterisk, floored at
-0.05 rad, 0.1 rad/s and 1 rad/s^2) and outputs by the slow task's peak |tau| (``norm_out``), so
-init_D is in units of those ranges (the reference default 25 I in raw units is far too narrow
-for 18-D). Diagonal metric (``diag_only``), the reference's metric learning rule.
+0.05 rad, 0.1 rad/s and 1 rad/s^2) and outputs by the slow task's peak |tau| of the model
+(``norm_out``), so init_D is in units of those ranges (the reference default 25 I in raw units is
+far too narrow for 18-D). Diagonal metric (``diag_only``), the reference's metric learning rule.
+
+init_D = (2, 50, 0.5) per block (q, qd, qdd): narrow in qd because the RTB Puma's Coulomb
+friction is a step of up to 2 x 25 N m (joint 1) at qd = 0 that a local linear model cannot
+follow; an RF that straddles a velocity reversal predicts the wrong friction sign. Measured on the
+quick protocol (full prior, Taylor mode): D = 0.5 everywhere gave 3.7 deg on the first slow
+cycle, (2, 20, 0.05) 2.4 deg, (2, 50, 0.1) 2.0 deg, (2, 50, 0.5) 1.5 deg. The LWPR cost per step
+grows linearly with the capacity (every slot's activation and a top-k per predict/update), so
+the capacity (400 per output) is a compromise between speed and room for the fast trajectory.
 """
 
 from __future__ import annotations
