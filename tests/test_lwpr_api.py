@@ -282,3 +282,17 @@ def _long_run(T: int):
         assert counts[-1] <= counts[len(counts) // 2] + 10  # the count saturates
     G = X[-2000:]
     assert nmse(cross(G), np.asarray(jlwpr.predict(s, G))[:, 0]) < 0.05
+
+
+@pytest.mark.parametrize("active_size", [4, 32])
+def test_sparse_prediction_equals_dense(stream, active_size):
+    """The active-set prediction (with its fallback to all RFs) equals visiting all RFs."""
+    X, Y = stream
+    s = jlwpr.init(2, 1, capacity=96, active_size=active_size, **CONFIGS["B"])
+    s, _ = jlwpr.fit(s, X, Y)
+    G, _ = cross_grid()
+    for cut in (0.0, 0.001, 0.1):
+        p, c = jlwpr.predict(s, G, cutoff=cut, conf=True)
+        pd, cd = jlwpr.predict(s, G, cutoff=cut, conf=True, dense=True)
+        np.testing.assert_allclose(np.asarray(p), np.asarray(pd), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(c), np.asarray(cd), rtol=1e-9, atol=1e-12)

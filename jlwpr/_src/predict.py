@@ -88,7 +88,8 @@ def predict_store(
         yp, conf = all_rfs(None)
         return yp, conf, w_max
     score = jnp.where(live, -q, -jnp.finfo(q.dtype).max)
-    idx, n_above = kernels.select_active(score, A, -kernels.q_threshold(cutoff, cfg.kernel))
+    q_thr = jnp.minimum(kernels.q_threshold(cutoff, cfg.kernel), 0.5 * jnp.finfo(q.dtype).max)
+    idx, n_above = kernels.select_active(score, A, -q_thr)  # inactive slots never count
 
     def active_set(_: Any) -> tuple[jax.Array, jax.Array]:
         g = (idx + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
