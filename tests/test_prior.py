@@ -40,7 +40,9 @@ def random_x(rng):
 
 
 def empty(norm_in, **kw):
-    return jlwpr.init(18, 6, capacity=32, active_size=8, init_D=0.5, norm_in=norm_in, **kw)
+    return jlwpr.init(
+        18, 6, capacity=32, max_reg=2, active_size=8, init_D=0.5, norm_in=norm_in, **kw
+    )
 
 
 def test_cold_start_predicts_the_prior_and_its_taylor_model(full_prior, norm_in):
@@ -150,7 +152,7 @@ def test_vmap_over_perturbed_priors_equals_separate_runs(robot, norm_in):
     def run(r, p, kappa):
         traces.append(1)
         learner = jlwpr.prior_learner(dynamics.make_prior(r, "full"), kappa=kappa)
-        state = jlwpr.init(18, 6, capacity=32, active_size=8, params=p)
+        state = jlwpr.init(18, 6, capacity=32, max_reg=2, active_size=8, params=p)
         state, _ = learner.fit(state, X, Y)
         return learner.predict(state, X[-1] + 0.05)[0], jlwpr.num_rfs(state)
 
@@ -171,6 +173,7 @@ def _learning_curve(prior, mode, X, Y, epochs, norm):
         18,
         Y.shape[1],
         capacity=512,
+        max_reg=2,
         active_size=32,
         init_D=2.0,
         norm_in=norm,
