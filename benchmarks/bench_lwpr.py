@@ -28,10 +28,11 @@ if "--single-thread" in sys.argv:  # must precede the first import of jax
         + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     )
 
+from dynamics.runtime import configure  # noqa: E402
+
+configure()  # float64 for the dynamics oracle, and the recommended XLA CPU flag (README)
+
 import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)  # the dynamics oracle needs float64 (benchmark only)
-
 import jax.numpy as jnp  # noqa: E402
 
 import jlwpr  # noqa: E402
@@ -276,6 +277,9 @@ def main(argv=None):
     ap.add_argument("--skip-cross", action="store_true")
     ap.add_argument("--skip-puma", action="store_true")
     ap.add_argument(
+        "--prior", action="store_true", help="also the prior-knowledge figures (bench_prior.py)"
+    )
+    ap.add_argument(
         "--single-thread", action="store_true", help="single-threaded XLA CPU (shared machines)"
     )
     a = ap.parse_args(argv)
@@ -297,6 +301,10 @@ def main(argv=None):
     if not a.skip_puma:
         res["puma18"] = bench_puma(n_train, a.quick, a.capacity, a.max_reg, a.active_size)
         print(json.dumps({"puma18": res["puma18"]}, indent=1))
+    if a.prior:
+        import bench_prior
+
+        res["prior"] = bench_prior.run(a.quick)
     res["load_average_after"] = os.getloadavg()
     with open(a.out, "w") as f:
         json.dump(res, f, indent=1)

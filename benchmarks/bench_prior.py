@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 from dynamics.runtime import configure
@@ -53,7 +54,9 @@ def bench_creation(model, norm):
     reusing = median_time(learner.predict, with_rf, x)
     plain = median_time(lambda s, x: jlwpr.predict(s, x), with_rf, x)
     rows = dict(
-        creating_us=1e6 * creating, not_creating_us=1e6 * reusing, plain_predict_us=1e6 * plain,
+        creating_us=1e6 * creating,
+        not_creating_us=1e6 * reusing,
+        plain_predict_us=1e6 * plain,
         compile_s=compile_s,
     )
     print("prediction that creates 6 prior RFs: {creating_us:8.1f} us".format(**rows))
@@ -89,16 +92,37 @@ def bench_learning(robot, model, n, checkpoints, norm):
             state, _ = jax.block_until_ready(learner.fit(state, Xtr[lo:hi], Ytr[lo:hi]))
             wall += time.perf_counter() - t
             e = nmse(learner, state, Xte, Yte)
-            curve.append(dict(samples=int(hi), nmse=e.tolist(), rfs=np.asarray(jlwpr.num_rfs(state)).tolist()))
+            curve.append(
+                dict(
+                    samples=int(hi), nmse=e.tolist(), rfs=np.asarray(jlwpr.num_rfs(state)).tolist()
+                )
+            )
         out[name] = dict(curve=curve, train_wall_s=wall)
         print(f"\n{name}: (training wall time {wall:.1f} s, compile included)")
         print("  samples  mean nMSE   per joint")
         for c in curve:
             print(f"  {c['samples']:7d}  {np.mean(c['nmse']):8.4f}   {np.round(c['nmse'], 4)}")
-    prior_err = np.mean((np.asarray(jax.vmap(dynamics.make_prior(model, "full"))(Xte)) - Yte) ** 2, 0)
+    prior_err = np.mean(
+        (np.asarray(jax.vmap(dynamics.make_prior(model, "full"))(Xte)) - Yte) ** 2, 0
+    )
     out["full prior alone"] = (prior_err / Yte.var(0)).tolist()
     print(f"\nthe +10 % full model alone: mean nMSE {np.mean(out['full prior alone']):.4f}")
     return out
+
+
+def run(quick: bool) -> dict:
+    """All figures of this benchmark (also run by ``bench_lwpr.py --prior``)."""
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=1.1)
+    n = 3000 if quick else 20000
+    norm = dynamics.sum_of_sines_stream(robot, 2 * n, seed=0)[0].std(0)
+    return dict(
+        settings=dict(LEARNER, kappa=KAPPA, stream_samples=n, rate_hz=100.0, norm_in="stream std"),
+        creation=bench_creation(model, norm),
+        learning=bench_learning(robot, model, n, 3 if quick else 5, norm),
+        devices=[str(d) for d in jax.devices()],
+        load_average=os.getloadavg(),
+    )
 
 
 def main(argv=None):
@@ -106,16 +130,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="a shorter stream")
     ap.add_argument("--out", default="benchmarks/results_prior.json")
     args = ap.parse_args(argv)
-    robot = dynamics.puma560()
-    model = dynamics.perturb(robot, scale=1.1)
-    n = 3000 if args.quick else 20000
-    norm = dynamics.sum_of_sines_stream(robot, 2 * n, seed=0)[0].std(0)
-    results = dict(
-        settings=dict(LEARNER, kappa=KAPPA, stream_samples=n, rate_hz=100.0, norm_in="stream std"),
-        creation=bench_creation(model, norm),
-        learning=bench_learning(robot, model, n, 3 if args.quick else 5, norm),
-        devices=[str(d) for d in jax.devices()],
-    )
+    results = run(args.quick)
     with open(args.out, "w") as f:
         json.dump(results, f, indent=1)
     print(f"wrote {args.out}")
