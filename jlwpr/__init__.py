@@ -14,8 +14,8 @@ from jlwpr._src.metric import (
     scale_by_transient,
 )
 from jlwpr._src.params import LWPRConfig, LWPRParams, make_config, make_params
-from jlwpr._src.prior import PriorLearner, create_from_prior, prior_learner
 from jlwpr._src.predict import predict, predict_jacobian
+from jlwpr._src.prior import PriorLearner, create_from_prior, prior_learner
 from jlwpr._src.state import LWPRState, RFState, init, num_rfs
 from jlwpr._src.update import add_rf, fit, update
 
