@@ -1,7 +1,6 @@
 """The asterisk task and its IK (spec `experiment.md` section 4)."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
