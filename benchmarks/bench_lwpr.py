@@ -69,35 +69,12 @@ def cross(X):
 
 
 def puma_stream(n: int, seed: int = 0, rate_hz: float = 100.0, n_sines: int = 4):
-    """Time-ordered sum-of-sines joint trajectories of the Puma 560 and their torques.
-
-    Each joint follows q_j(t) = m_j + Σ_k A_jk sin(ω_jk t + φ_jk) inside its limits (total
-    amplitude 0.6 of the half range around the middle) with frequencies scaled so that the RMS
-    joint velocity is 1 rad/s; qd, qdd are the analytic derivatives. x = (q, qd, qdd) (18-D),
-    y = τ = inverse_dynamics(q, qd, qdd) (6 outputs, float64).
-
-    Returns:
-      (X, Y): (n, 18) and (n, 6) float64 arrays.
-    """
+    """The 18-D Puma 560 stream: `dynamics.sum_of_sines_stream` of the nominal robot, (n, 18), (n, 6)."""
     import dynamics
 
-    robot = dynamics.puma560()
-    rng = np.random.default_rng(seed)
-    qlim = np.asarray(robot.qlim)
-    mid, half = qlim.mean(1), 0.5 * (qlim[:, 1] - qlim[:, 0])
-    A = rng.uniform(0.5, 1.0, (6, n_sines))
-    A *= (0.6 * half / A.sum(1))[:, None]
-    w = rng.uniform(0.2, 1.0, (6, n_sines))
-    w *= (1.0 / np.sqrt(0.5 * np.sum((A * w) ** 2, 1)))[:, None]  # RMS qd = 1 rad/s
-    ph = rng.uniform(0, 2 * np.pi, (6, n_sines))
-    t = np.arange(n)[:, None, None] / rate_hz
-    arg = w * t + ph
-    q = mid + np.sum(A * np.sin(arg), -1)
-    qd = np.sum(A * w * np.cos(arg), -1)
-    qdd = -np.sum(A * w * w * np.sin(arg), -1)
-    f = jax.jit(jax.vmap(lambda a, b, c: dynamics.inverse_dynamics(robot, a, b, c)))
-    tau = np.asarray(f(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)))
-    return np.concatenate([q, qd, qdd], 1), tau
+    return dynamics.sum_of_sines_stream(
+        dynamics.puma560(), n, seed=seed, rate_hz=rate_hz, n_sines=n_sines
+    )
 
 
 # ----------------------------------------------------------------------------------------------
