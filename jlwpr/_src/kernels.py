@@ -91,16 +91,7 @@ def activations(
       (w, w', w'', dx) with shapes (K,), (K,), (K,), (K, N).
     """
     dx = x[None, :] - c
-    if diag_only:
-        # an unrolled sum over the N columns: one elementwise loop fusion (a reduce here gets
-        # lowered to a slow library call on CPU)
-        t = D * dx * dx
-        q = t[:, 0]
-        for n in range(1, t.shape[1]):
-            q = q + t[:, n]
-    else:
-        q = jax.vmap(lambda d, v: distance(d, v, diag_only))(D, dx)
-    w, dw, ddw = kernel(q, kind)
+    w, dw, ddw = kernel(distances(c, D, active, x, diag_only), kind)
     zero = jnp.zeros_like(w)
     return jnp.where(active, w, zero), jnp.where(active, dw, zero), jnp.where(active, ddw, zero), dx
 
