@@ -39,11 +39,7 @@ LWPR_DEFAULTS: dict[str, Any] = dict(
     init_alpha=10.0,
     w_gen=0.1,
     w_prune=0.95,
-    penalty=1e-6,
-    init_lambda=0.999,
-    final_lambda=0.99999,
-    tau_lambda=0.9999,
-)
+)  # every other hyperparameter keeps the reference's default (jlwpr.make_params)
 
 
 @dataclasses.dataclass(frozen=True)
