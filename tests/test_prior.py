@@ -212,7 +212,7 @@ def _select(prior, outputs):
 def test_learning_corrects_the_prior(model, stream, outputs):
     """Residual mode: the +10 % model's error falls well below the prior's own (test nMSE).
 
-    Measured (all joints, 1500 training samples, 3 passes): 0.0102 -> 0.0002 on average.
+    Measured (all joints, 2000 training samples, 3 passes): 0.0102 -> 0.0002 on average.
     """
     X, Y, norm = stream
     Y = Y[:, outputs]
@@ -227,7 +227,7 @@ def test_learning_corrects_the_prior(model, stream, outputs):
 def test_taylor_priors_learn_and_the_full_prior_starts_better(model, stream, outputs):
     """Taylor mode: both priors improve; gravity-only starts far worse than the full prior.
 
-    Measured (all joints, mean nMSE over passes 0..2): full 0.097 -> 0.036 -> 0.027, gravity
+    Measured (all joints, 2000 training samples, mean nMSE over passes 0..2): full 0.097 -> 0.036 -> 0.027, gravity
     0.87 -> 0.41 -> 0.16, against 0.010 for the +10 % model alone (see the README).
     """
     X, Y, norm = stream
