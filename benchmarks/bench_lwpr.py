@@ -3,10 +3,12 @@ Puma 560 inverse-dynamics stream (time-ordered sum-of-sines joint trajectories).
 
 Usage::
 
-    python benchmarks/bench_lwpr.py [--quick] [--out benchmarks/results_lwpr.json]
+    python benchmarks/bench_lwpr.py [--quick] [--cpu-devices N] [--out benchmarks/results_lwpr.json]
 
-Prints the figures and writes them as JSON. Compile time is measured separately from run time
-(every timed call is preceded by a warm-up call of the same shapes).
+The CPU is split into ``--cpu-devices`` host devices (default: one per core); the single-model
+figures run on the first, and the six outputs are also fitted split over all of them
+(`jlwpr.fit_parallel`). Prints the figures and writes them as JSON. Compile time is measured
+separately from run time (every timed call is preceded by a warm-up call of the same shapes).
 """
 
 from __future__ import annotations
@@ -28,8 +30,18 @@ if "--single-thread" in sys.argv:  # must precede the first import of jax
         + " --xla_cpu_multi_thread_eigen=false"
     )
 
-from dynamics.runtime import configure  # noqa: E402
+from dynamics.runtime import configure, host_devices  # noqa: E402
 
+
+def _cpu_devices(argv) -> int:
+    """``--cpu-devices N`` (default: one per core), read before JAX starts."""
+    for i, a in enumerate(argv):
+        if a.startswith("--cpu-devices"):
+            return int(a.partition("=")[2] or argv[i + 1])
+    return os.cpu_count() or 1
+
+
+host_devices(_cpu_devices(sys.argv))  # the outputs split over host devices (fit_parallel)
 configure()  # float64 for the dynamics oracle, and the recommended XLA CPU flag (README)
 
 import jax  # noqa: E402
@@ -163,6 +175,13 @@ def bench_puma(n_train: int, quick: bool, capacity: int, max_reg: int, active_si
     Xte_j = jnp.asarray(Xte, F32)
     _, _, tp = timed(pf, s6f, Xte_j, repeat=2)
     out["predict6_per_s_batched"] = len(Xte) / tp
+    if jax.device_count() > 1:  # the six outputs split over the host devices, one group each
+        (sp, _), first, tpar = timed(jlwpr.fit_parallel, s6, Xj, Yj)
+        out["fit6_parallel_devices"] = jlwpr.groups_for(6, jax.device_count())
+        out["fit6_parallel_compile_s"] = first - tpar
+        out["fit6_parallel_samples_per_s"] = n_train / tpar
+        Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, F32)), np.float64)
+        out["fit6_parallel_max_abs_diff"] = float(np.max(np.abs(Pp - P)))
 
     # one output (joint 1), the target of ≥ 20k updates/s at ≈ 500 RFs
     s1 = jlwpr.init(
@@ -259,6 +278,10 @@ def main(argv=None):
     ap.add_argument(
         "--single-thread", action="store_true", help="single-threaded XLA CPU (shared machines)"
     )
+    ap.add_argument(
+        "--cpu-devices", type=int, default=None,
+        help="host devices for the six outputs split over cores (default: one per core)",
+    )
     a = ap.parse_args(argv)
     n_train = a.n_train or (10_000 if a.quick else 50_000)
     res = dict(
@@ -270,6 +293,7 @@ def main(argv=None):
         ),
         quick=a.quick,
         single_thread=a.single_thread,
+        devices=jax.device_count(),
         load_average_before=os.getloadavg(),
     )
     if not a.skip_cross:

@@ -8,30 +8,72 @@ from __future__ import annotations
 
 import os
 
-CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
-"""XLA CPU flags we recommend.
-
-XLA's newer CPU fusion emitter recomputes shared subexpressions of large scalar DAGs (the RNEA,
-its Jacobians, the LWPR update): measured with jax 0.10.2 on 2 cores, a batched RNEA took 60-80 us
-per state with it and 0.55 us without, a batched 6x18 Jacobian 250-600 us against 10-20 us.
-"""
+SMALL_LOOP_BYTES = 10_000_000
+"""XLA CPU compiles a while loop that touches fewer bytes than this as one function (see below)."""
 
 
-def configure(*, x64: bool = True, cpu_flags: bool = True) -> None:
-    """Enable float64 and the recommended XLA CPU flags for this process.
+def recommended_cpu_flags(small_loop_bytes: int | None = SMALL_LOOP_BYTES) -> tuple[str, ...]:
+    """The XLA CPU flags we recommend (measured with jax 0.10.2 on 2 cores).
+
+    - ``--xla_cpu_use_fusion_emitters=false``: XLA's newer CPU fusion emitter recomputes shared
+      subexpressions of large scalar DAGs (the RNEA, its Jacobians, the LWPR update): a batched
+      RNEA took 60-80 us per state with it and 0.55 us without, a batched 6x18 Jacobian
+      250-600 us against 10-20 us.
+    - ``xla_cpu_small_while_loop_byte_threshold`` (an ``--xla_backend_extra_options`` key;
+      XLA's default is 1 kB): a while loop (a ``lax.scan``, a ``fori_loop``, or the loop that a
+      scatter expands into) that touches fewer bytes is compiled as one function, instead of
+      running its body as a graph of separate kernels at about 100 ns of dispatch each.
+      `SMALL_LOOP_BYTES` (10 MB) covers the write-back of an LWPR update's active rows into
+      the store and brax's inner loops: the closed loop with the full prior ran 685 -> 306 us
+      per step, CT 212 -> 45 us, one output's LWPR update 13,000 -> 20,000-25,000 per second,
+      with the same results. The price is compile time where a whole scan falls under the
+      threshold: small models (a test's 16-slot learner) compile their entire run as one
+      function, 2-3x slower; larger thresholds do that to the paper's closed loop too (no
+      faster, 72 s instead of 24 s to compile). ``None`` leaves XLA's default.
+    """
+    flags = ("--xla_cpu_use_fusion_emitters=false",)
+    if small_loop_bytes is None:
+        return flags
+    return flags + (
+        f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={small_loop_bytes}",
+    )
+
+
+def configure(
+    *, x64: bool = True, cpu_flags: bool = True, small_loop_bytes: int | None = SMALL_LOOP_BYTES
+) -> None:
+    """Enable float64 and the recommended XLA CPU flags (`recommended_cpu_flags`) for this process.
 
     XLA reads ``XLA_FLAGS`` once, when the backend starts: call this before any JAX computation.
-    Flags the user already set in ``XLA_FLAGS`` are kept.
+    Flags the user already set in ``XLA_FLAGS`` are kept (`with_cpu_flags`).
     """
     if cpu_flags:
-        current = os.environ.get("XLA_FLAGS", "")
-        missing = [f for f in CPU_FLAGS if f.split("=")[0] not in current]
-        if missing:
-            os.environ["XLA_FLAGS"] = " ".join([current, *missing]).strip()
+        flags = recommended_cpu_flags(small_loop_bytes)
+        os.environ["XLA_FLAGS"] = with_cpu_flags(os.environ.get("XLA_FLAGS", ""), flags)
     if x64:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+
+
+def with_cpu_flags(xla_flags: str, flags: tuple[str, ...] | None = None) -> str:
+    """``xla_flags`` plus each of ``flags`` (default: `recommended_cpu_flags()`) not set there.
+
+    ``--xla_backend_extra_options`` holds one comma-separated map: our key is merged into the
+    user's map (a second occurrence of the flag would replace it), unless the user set that key.
+    """
+    out = xla_flags.split()
+    for flag in recommended_cpu_flags() if flags is None else flags:
+        name, _, value = flag.partition("=")
+        given = [i for i, f in enumerate(out) if f.partition("=")[0] == name]
+        if not given:
+            out.append(flag)
+        elif name == "--xla_backend_extra_options":
+            i = given[-1]
+            options = out[i].partition("=")[2]
+            if value.partition("=")[0] not in {o.partition("=")[0] for o in options.split(",")}:
+                out[i] = f"{name}={options},{value}" if options else flag
+    return " ".join(out)
 
 
 def host_devices(n: int) -> None:

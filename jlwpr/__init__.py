@@ -13,6 +13,7 @@ from jlwpr._src.metric import (
     scale_by_lwpr_rate,
     scale_by_transient,
 )
+from jlwpr._src.parallel import fit_parallel, groups_for, merge_outputs, split_outputs
 from jlwpr._src.params import LWPRConfig, LWPRParams, make_config, make_params
 from jlwpr._src.predict import predict, predict_jacobian
 from jlwpr._src.prior import PriorLearner, create_from_prior, prior_learner
@@ -31,10 +32,13 @@ __all__ = [
     "create_from_prior",
     "dist_derivatives",
     "fit",
+    "fit_parallel",
+    "groups_for",
     "init",
     "load",
     "make_config",
     "make_params",
+    "merge_outputs",
     "num_rfs",
     "predict",
     "predict_jacobian",
@@ -43,5 +47,6 @@ __all__ = [
     "save",
     "scale_by_lwpr_rate",
     "scale_by_transient",
+    "split_outputs",
     "update",
 ]

@@ -1,5 +1,11 @@
-"""Test configuration: float64 (the dynamics oracles need it) and the recommended XLA CPU flags."""
+"""Test configuration: float64 (the dynamics oracles need it) and the recommended XLA CPU flags.
+
+The tests compile many small models, whose whole ``lax.scan`` falls under the recommended
+small-loop threshold and would compile as one function (the suite took 14.5 instead of 9
+minutes); they keep XLA's default threshold. `tests/test_runtime.py` checks that the threshold
+changes no result.
+"""
 
 from dynamics.runtime import configure
 
-configure()
+configure(small_loop_bytes=None)

@@ -1,0 +1,138 @@
+"""Outputs learned in parallel: a multi-output model split into groups, one per device (spec §1).
+
+Each output has its own RF set and its own update, so a model of O outputs is exactly G models of
+O/G outputs each. `split_outputs` stacks the G models on a leading axis, `merge_outputs` undoes
+it, and `fit_parallel` runs ``jit(vmap(fit))`` over the groups with the group axis sharded over
+devices (a 1-D mesh and `NamedSharding`): on a CPU split into host devices
+(``--xla_force_host_platform_device_count``, `dynamics.runtime.host_devices`) every core learns
+its share of the outputs.
+
+The split model learns what the whole one does, with one exception: a sample whose y is not
+finite in some outputs is skipped only by the groups that hold those outputs (the whole model
+skips it for all). The merged ``n_data`` is then the smallest of the groups', ``n_skipped`` the
+largest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .state import LWPRState
+from .update import _check_xy, fit
+
+_PER_OUTPUT = ("n_refused", "n_pruned", "n_saturated")
+
+
+def _check_unbatched(state: LWPRState) -> None:
+    if jnp.ndim(state.n_data) != 0:
+        raise ValueError(
+            "split_outputs takes a single model, not a batch of models "
+            f"(n_data has shape {jnp.shape(state.n_data)})"
+        )
+
+
+def split_outputs(state: LWPRState, groups: int) -> LWPRState:
+    """The model as ``groups`` models of n_out/groups consecutive outputs, stacked on axis 0.
+
+    Raises:
+      ValueError: if ``groups`` does not divide n_out, or ``state`` is itself a batch.
+    """
+    _check_unbatched(state)
+    n_out = state.config.n_out
+    if groups < 1 or n_out % groups:
+        raise ValueError(f"{groups} groups do not divide the {n_out} outputs")
+    per = n_out // groups
+
+    def stack(a: jax.Array) -> jax.Array:
+        return jnp.broadcast_to(a, (groups,) + jnp.shape(a))
+
+    store = jax.tree_util.tree_map(
+        lambda a: a.reshape((groups, a.shape[0] // groups) + a.shape[1:]), state.store
+    )
+    params = jax.tree_util.tree_map(stack, state.params)
+    params = params._replace(norm_out=state.params.norm_out.reshape(groups, per))
+    counters = {k: getattr(state, k).reshape(groups, per) for k in _PER_OUTPUT}
+    return state._replace(
+        store=store,
+        params=params,
+        n_data=stack(state.n_data),
+        n_skipped=stack(state.n_skipped),
+        config=dataclasses.replace(state.config, n_out=per),
+        **counters,
+    )
+
+
+def merge_outputs(stacked: LWPRState) -> LWPRState:
+    """The inverse of `split_outputs`: one model of all the groups' outputs, in order."""
+    groups = jnp.shape(stacked.n_data)[0]
+    store = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), stacked.store)
+    params = jax.tree_util.tree_map(lambda a: a[0], stacked.params)
+    params = params._replace(norm_out=stacked.params.norm_out.reshape(-1))
+    counters = {k: getattr(stacked, k).reshape(-1) for k in _PER_OUTPUT}
+    return stacked._replace(
+        store=store,
+        params=params,
+        n_data=jnp.min(stacked.n_data),
+        n_skipped=jnp.max(stacked.n_skipped),
+        config=dataclasses.replace(stacked.config, n_out=stacked.config.n_out * groups),
+        **counters,
+    )
+
+
+@functools.cache
+def _sharded_fit(devices: tuple[jax.Device, ...]):
+    mesh = Mesh(np.asarray(devices), ("outputs",))
+    split, whole = NamedSharding(mesh, PartitionSpec("outputs")), NamedSharding(mesh, PartitionSpec())
+    return jax.jit(
+        jax.vmap(fit, in_axes=(0, None, 0)),
+        in_shardings=(split, whole, split),
+        out_shardings=(split, split),
+    )
+
+
+def groups_for(n_out: int, n_devices: int) -> int:
+    """The largest number of groups ≤ ``n_devices`` that divides ``n_out``."""
+    return max(g for g in range(1, min(n_out, n_devices) + 1) if n_out % g == 0)
+
+
+def fit_parallel(
+    state: LWPRState,
+    X: jax.Array,
+    Y: jax.Array,
+    *,
+    devices: Sequence[jax.Device] | None = None,
+) -> tuple[LWPRState, jax.Array]:
+    """`fit` with the outputs split over ``devices`` (default: all of `jax.devices()`).
+
+    The outputs are split into G = `groups_for`(n_out, len(devices)) groups, one per device;
+    with one device this is `fit`. Compiled once per device set and model shape.
+
+    Args:
+      state: an unbatched model.
+      X: (T, n_in) inputs; Y: (T, n_out) targets (or (T,) for one output).
+
+    Returns:
+      (state, Yp): the merged model and the (T, n_out) a-posteriori predictions.
+    """
+    _check_unbatched(state)
+    cfg = state.config
+    X, Y = jnp.asarray(X), jnp.asarray(Y)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
+        raise ValueError(f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape}, {Y.shape}")
+    _check_xy(cfg, X[0], Y[0])
+    devices = tuple(jax.devices() if devices is None else devices)
+    groups = groups_for(cfg.n_out, len(devices))
+    if groups == 1:
+        return fit(state, X, Y)
+    Yg = jnp.moveaxis(Y.reshape(Y.shape[0], groups, -1), 1, 0)
+    out, Yp = _sharded_fit(devices[:groups])(split_outputs(state, groups), X, Yg)
+    return merge_outputs(out), jnp.moveaxis(Yp, 0, 1).reshape(Y.shape)

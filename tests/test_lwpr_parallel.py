@@ -1,0 +1,121 @@
+"""Outputs split into groups (`jlwpr.split_outputs`, `merge_outputs`, `fit_parallel`).
+
+Oracle: the whole multi-output model fitted by `jlwpr.fit` (each output's RF set is
+independent, so the groups must learn exactly what it learns).
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jlwpr
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def stream(n=300, n_out=4, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (n, 3))
+    W = rng.normal(size=(3, n_out))
+    Y = np.sin(2 * X) @ W + 0.3 * X[:, :1] ** 2
+    return jnp.asarray(X), jnp.asarray(Y)
+
+
+def model(n_out=4):
+    return jlwpr.init(3, n_out, capacity=24, active_size=8, init_D=4.0, w_gen=0.3)
+
+
+def assert_same(a, b):
+    assert a.config == b.config
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_merge_undoes_split():
+    X, Y = stream()
+    s, _ = jlwpr.fit(model(), X, Y)
+    for g in (1, 2, 4):
+        parts = jlwpr.split_outputs(s, g)
+        assert parts.config.n_out == 4 // g and parts.store.f.shape[0] == g
+        assert_same(jlwpr.merge_outputs(parts), s)
+
+
+def test_groups_learn_what_the_whole_model_learns():
+    X, Y = stream()
+    whole, Yp = jlwpr.fit(model(), X, Y)
+    parts = jlwpr.split_outputs(model(), 2)
+    Yg = jnp.moveaxis(Y.reshape(len(Y), 2, 2), 1, 0)
+    out, Ypg = jax.vmap(jlwpr.fit, in_axes=(0, None, 0))(parts, X, Yg)
+    merged = jlwpr.merge_outputs(out)
+    assert np.all(np.asarray(jlwpr.num_rfs(whole)) > 2)
+    np.testing.assert_array_equal(jlwpr.num_rfs(merged), jlwpr.num_rfs(whole))
+    np.testing.assert_allclose(jnp.moveaxis(Ypg, 0, 1).reshape(Y.shape), Yp, rtol=1e-12,
+                               atol=1e-12)
+    np.testing.assert_allclose(merged.store.f, whole.store.f, rtol=1e-12, atol=1e-12)
+    q = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (50, 3)))
+    np.testing.assert_allclose(jlwpr.predict(merged, q), jlwpr.predict(whole, q), rtol=1e-12,
+                               atol=1e-12)
+
+
+def test_fit_parallel_on_one_device_is_fit():
+    X, Y = stream()
+    a, Ya = jlwpr.fit_parallel(model(), X, Y, devices=jax.devices()[:1])
+    b, Yb = jlwpr.fit(model(), X, Y)
+    assert_same(a, b)
+    np.testing.assert_array_equal(Ya, Yb)
+
+
+def test_nan_target_is_skipped_by_its_group_only():
+    X, Y = stream(n=40)
+    Y = Y.at[5, 3].set(jnp.nan)
+    parts = jlwpr.split_outputs(model(), 2)
+    Yg = jnp.moveaxis(Y.reshape(len(Y), 2, 2), 1, 0)
+    out, _ = jax.vmap(jlwpr.fit, in_axes=(0, None, 0))(parts, X, Yg)
+    np.testing.assert_array_equal(out.n_skipped, [0, 1])
+    merged = jlwpr.merge_outputs(out)
+    assert int(merged.n_skipped) == 1 and int(merged.n_data) == 39
+
+
+def test_invalid_splits_raise():
+    s = model()
+    with pytest.raises(ValueError, match="do not divide"):
+        jlwpr.split_outputs(s, 3)
+    with pytest.raises(ValueError, match="single model"):
+        jlwpr.split_outputs(jlwpr.split_outputs(s, 2), 2)
+    X, Y = stream()
+    with pytest.raises(ValueError, match="shape"):
+        jlwpr.fit_parallel(s, X, Y[:, :3])
+    assert [jlwpr.groups_for(6, d) for d in (1, 2, 3, 4, 5, 6, 8)] == [1, 2, 3, 3, 3, 6, 6]
+    assert jlwpr.groups_for(5, 2) == 1
+
+
+def test_fit_parallel_on_two_host_devices_equals_fit():
+    X, Y = stream()
+    whole, Yp = jlwpr.fit(model(), X, Y)
+    code = (
+        "import json\n"
+        "from dynamics.runtime import configure; configure()\n"
+        "import jax, numpy as np\n"
+        "assert jax.device_count() == 2, jax.devices()\n"
+        "import jlwpr\n"
+        "from tests.test_lwpr_parallel import model, stream\n"
+        "X, Y = stream()\n"
+        "s, Yp = jlwpr.fit_parallel(model(), X, Y)\n"
+        "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"
+        "                      n=np.asarray(jlwpr.num_rfs(s)).tolist())))\n"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    np.testing.assert_array_equal(got["n"], jlwpr.num_rfs(whole))
+    np.testing.assert_allclose(got["Yp"], Yp, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got["f"], whole.store.f, rtol=1e-12, atol=1e-12)

@@ -1,0 +1,61 @@
+"""`dynamics.runtime`: the recommended XLA flags, added without overriding the user's, change
+the speed and not the results."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from dynamics.runtime import SMALL_LOOP_BYTES, recommended_cpu_flags, with_cpu_flags
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EXTRA = "--xla_backend_extra_options"
+KEY = "xla_cpu_small_while_loop_byte_threshold"
+
+
+def test_adds_every_flag_to_empty_flags():
+    assert with_cpu_flags("").split() == list(recommended_cpu_flags())
+    assert f"{EXTRA}={KEY}={SMALL_LOOP_BYTES}" in recommended_cpu_flags()
+    assert not any(f.startswith(EXTRA) for f in recommended_cpu_flags(None))
+
+
+def test_keeps_the_users_values():
+    user = f"--xla_cpu_use_fusion_emitters=true {EXTRA}={KEY}=5"
+    assert with_cpu_flags(user) == user
+
+
+def test_merges_into_the_users_extra_options():
+    out = with_cpu_flags(f"--xla_force_host_platform_device_count=2 {EXTRA}=a=1").split()
+    assert out[0] == "--xla_force_host_platform_device_count=2"
+    assert f"{EXTRA}=a=1,{KEY}={SMALL_LOOP_BYTES}" in out
+    assert sum(f.startswith(EXTRA) for f in out) == 1
+    assert with_cpu_flags(" ".join(out)) == " ".join(out)
+
+
+RUN = (
+    "import json, sys\n"
+    "from dynamics.runtime import configure; configure(small_loop_bytes=int(sys.argv[1]) or None)\n"
+    "import jax, jax.numpy as jnp, numpy as np, jlwpr\n"
+    "rng = np.random.default_rng(0)\n"
+    "X = jnp.asarray(rng.uniform(-1, 1, (400, 4)))\n"
+    "Y = jnp.stack([jnp.sin(3 * X[:, 0]) * X[:, 1], jnp.cos(2 * X[:, 2]) + X[:, 3]], 1)\n"
+    "s, Yp = jlwpr.fit(jlwpr.init(4, 2, capacity=32, active_size=8, init_D=4.0), X, Y)\n"
+    "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), n=np.asarray(jlwpr.num_rfs(s)).tolist())))\n"
+)
+
+
+def _run(small_loop_bytes):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", RUN, str(small_loop_bytes)], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_small_loop_threshold_changes_no_result():
+    hoisted, default = _run(SMALL_LOOP_BYTES), _run(0)
+    assert hoisted["n"] == default["n"] and min(default["n"]) > 2
+    np.testing.assert_allclose(hoisted["Yp"], default["Yp"], rtol=1e-13, atol=1e-13)
