@@ -2,12 +2,15 @@
 
 Usage::
 
-    python benchmarks/bench_closed_loop.py [--plant brax|native] [--cycles 2] [--out FILE.json]
+    python benchmarks/bench_closed_loop.py [--plant brax|native] [--cycles 2] [--repeat 3]
+                                           [--out FILE.json]
 
 One run at a time on the CPU; compile time is measured separately (``jit.lower().compile()``),
 then ``--cycles`` slow cycles (10.8 s each) are run from a fresh model in chunks of 864 control
 steps (the loop of ``python -m sweeps.paper``). The LWPR cost grows with the number of RFs, so
-the figure is for a model that starts empty and learns during the timed cycles.
+the figure is for a model that starts empty and learns during the timed cycles. The run is
+repeated ``--repeat`` times from the same start and the fastest is reported (the machine's other
+tenants steal CPU time at random).
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ def main(argv=None) -> int:
     p.add_argument("--controllers", default="full,gravity,none,full-residual")
     p.add_argument("--config", default=None)
     p.add_argument("--out", default=None)
+    p.add_argument("--repeat", type=int, default=3,
+                   help="runs per controller; the fastest is reported (shared machines)")
     a = p.parse_args(argv)
     settings = Settings.from_json(a.config)
     robot = dynamics.puma560()
@@ -65,12 +70,15 @@ def main(argv=None) -> int:
         loop.run.lower(model, params, s0, Reference(*(x[:chunk] for x in ref))).compile()
         t_compile = time.time() - t0
         loop.run(model, params, s0, Reference(*(x[:chunk] for x in ref)))  # warm the cache
-        t0 = time.time()
-        _, res = proto.run_stage(loop, model, params, s0, ref, a.cycles, chunk=chunk)
-        wall = time.time() - t0
+        walls = []
+        for _ in range(max(1, a.repeat)):
+            t0 = time.time()
+            _, res = proto.run_stage(loop, model, params, s0, ref, a.cycles, chunk=chunk)
+            walls.append(time.time() - t0)
+        wall = min(walls)
         sim = a.cycles * 10.8
         out[cfg.name] = dict(compile_s=t_compile, wall_s=wall, sim_s=sim, realtime=sim / wall,
-                             us_per_step=wall / (sim * 400) * 1e6,
+                             us_per_step=wall / (sim * 400) * 1e6, wall_s_runs=walls,
                              final_rfs=np.asarray(res.n_rfs[-1]).tolist())
         print(f"{cfg.name:<22} compile {t_compile:6.1f} s   {sim / wall:6.2f} sim-s/wall-s   "
               f"{out[cfg.name]['us_per_step']:7.0f} us/step   RFs {out[cfg.name]['final_rfs']}",
