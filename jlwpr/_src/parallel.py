@@ -33,7 +33,7 @@ _PER_OUTPUT = ("n_refused", "n_pruned", "n_saturated")
 def _check_unbatched(state: LWPRState) -> None:
     if jnp.ndim(state.n_data) != 0:
         raise ValueError(
-            "split_outputs takes a single model, not a batch of models "
+            "expected a single model, not a batch of models "
             f"(n_data has shape {jnp.shape(state.n_data)})"
         )
 
