@@ -26,7 +26,7 @@ def recommended_cpu_flags(small_loop_bytes: int | None = SMALL_LOOP_BYTES) -> tu
       `SMALL_LOOP_BYTES` (10 MB) covers the write-back of an LWPR update's active rows into
       the store and brax's inner loops: the closed loop with the full prior ran 685 -> 306 us
       per step, CT 212 -> 45 us, one output's LWPR update 13,000 -> 20,000-25,000 per second,
-      with the same results. The price is compile time where a whole scan falls under the
+      with results equal to round-off. The price is compile time where a whole scan falls under the
       threshold: small models (a test's 16-slot learner) compile their entire run as one
       function, 2-3x slower; larger thresholds do that to the paper's closed loop too (no
       faster, 72 s instead of 24 s to compile). ``None`` leaves XLA's default.
