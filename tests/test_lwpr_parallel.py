@@ -5,9 +5,6 @@ independent, so the groups must learn exactly what it learns).
 """
 
 import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +12,7 @@ import numpy as np
 import pytest
 
 import jlwpr
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.subprocess_run import run_python
 
 
 def stream(n=300, n_out=4, seed=0):
@@ -110,12 +106,7 @@ def test_fit_parallel_on_two_host_devices_equals_fit():
         "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"
         "                      n=np.asarray(jlwpr.num_rfs(s)).tolist())))\n"
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
-                       text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    got = json.loads(p.stdout.strip().splitlines()[-1])
+    got = json.loads(run_python(code, xla_flags="--xla_force_host_platform_device_count=2"))
     np.testing.assert_array_equal(got["n"], jlwpr.num_rfs(whole))
     np.testing.assert_allclose(got["Yp"], Yp, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(got["f"], whole.store.f, rtol=1e-12, atol=1e-12)

@@ -2,15 +2,12 @@
 the speed and not the results."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 
 from dynamics.runtime import SMALL_LOOP_BYTES, recommended_cpu_flags, with_cpu_flags
+from tests.subprocess_run import run_python
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXTRA = "--xla_backend_extra_options"
 KEY = "xla_cpu_small_while_loop_byte_threshold"
 
@@ -47,12 +44,7 @@ RUN = (
 
 
 def _run(small_loop_bytes):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("XLA_FLAGS", None)
-    p = subprocess.run([sys.executable, "-c", RUN, str(small_loop_bytes)], env=env, cwd=ROOT,
-                       capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return json.loads(run_python(RUN, str(small_loop_bytes)))
 
 
 def test_small_loop_threshold_changes_no_result():

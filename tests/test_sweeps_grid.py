@@ -3,7 +3,6 @@
 import json
 import os
 import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from sweeps import sweep as sw
 from sweeps.experiment import experiment
 from sweeps.settings import Settings
+from tests.subprocess_run import run_python
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STREAM = sw.Task(kind="stream", stages=("slow",), n_cycles=(("slow", 2), ("fast", 1)), steps=120,
@@ -123,16 +123,12 @@ def test_sharded_over_two_host_devices_equals_unsharded(stream_sweep):
         "r = sw.run_sweep(exp, STREAM, CFGS, sys.argv[1], chunk=2, progress=False)\n"
         "print(json.dumps([row['slow_curve'] for row in r.rows]))\n"
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with_tmp = os.path.join(ROOT, ".pytest_sweep_2dev")
     try:
-        p = subprocess.run([sys.executable, "-c", code, with_tmp], env=env, cwd=ROOT,
-                           capture_output=True, text=True, timeout=900)
+        out = run_python(code, with_tmp, xla_flags="--xla_force_host_platform_device_count=2")
     finally:
         subprocess.run(["rm", "-rf", with_tmp])
-    assert p.returncode == 0, p.stderr[-3000:]
-    curves = json.loads(p.stdout.strip().splitlines()[-1])
+    curves = json.loads(out)
     for c, row in zip(curves, res.rows, strict=True):
         np.testing.assert_allclose(c, row["slow_curve"], rtol=1e-9)
 
