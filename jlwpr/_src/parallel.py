@@ -89,7 +89,8 @@ def merge_outputs(stacked: LWPRState) -> LWPRState:
 @functools.cache
 def _sharded_fit(devices: tuple[jax.Device, ...]):
     mesh = Mesh(np.asarray(devices), ("outputs",))
-    split, whole = NamedSharding(mesh, PartitionSpec("outputs")), NamedSharding(mesh, PartitionSpec())
+    split = NamedSharding(mesh, PartitionSpec("outputs"))
+    whole = NamedSharding(mesh, PartitionSpec())
     return jax.jit(
         jax.vmap(fit, in_axes=(0, None, 0)),
         in_shardings=(split, whole, split),
@@ -127,7 +128,9 @@ def fit_parallel(
     if Y.ndim == 1:
         Y = Y[:, None]
     if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
-        raise ValueError(f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape}, {Y.shape}")
+        raise ValueError(
+            f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape}, {Y.shape}"
+        )
     _check_xy(cfg, X[0], Y[0])
     devices = tuple(jax.devices() if devices is None else devices)
     groups = groups_for(cfg.n_out, len(devices))
