@@ -28,8 +28,9 @@ def recommended_cpu_flags(small_loop_bytes: int | None = SMALL_LOOP_BYTES) -> tu
       per step, CT 212 -> 45 us, one output's LWPR update 13,000 -> 20,000-25,000 per second,
       with results equal to round-off. The price is compile time where a whole scan falls under the
       threshold: small models (a test's 16-slot learner) compile their entire run as one
-      function, 2-3x slower; larger thresholds do that to the paper's closed loop too (no
-      faster, 72 s instead of 24 s to compile). ``None`` leaves XLA's default.
+      function, 2-3x slower; larger thresholds do that to the paper's closed loop too (40 MB:
+      64 s instead of 20 s to compile, 178 instead of 227 us per step with the full prior).
+      ``None`` leaves XLA's default.
     """
     flags = ("--xla_cpu_use_fusion_emitters=false",)
     if small_loop_bytes is None:

@@ -31,6 +31,9 @@ import numpy as np
 
 import jlwpr
 
+LEARNER_DTYPES = ("float64", "float32")
+"""Float dtypes of the learner (`Settings.dtype`); the dynamics, plant and controller stay float64."""
+
 LWPR_DEFAULTS: dict[str, Any] = dict(
     # normalised units, per block (q, qd, qdd): an RF spans about 2 / sqrt(D) task ranges; narrow
     # in qd so that an RF rarely straddles a velocity reversal (the Coulomb step)
@@ -53,6 +56,9 @@ class Settings:
       max_reg: PLS directions per RF.
       lwpr: LWPR hyperparameters by the reference's names (`jlwpr.init`), without norm_in/out.
       model_scale: the controller's model is `dynamics.perturb(robot, scale=model_scale)`.
+      dtype: float dtype of the learner's state and hyperparameters (`LEARNER_DTYPES`). Its
+        inputs and outputs are cast at the learner's boundary; the prior's Taylor models come
+        from the float64 model and are stored in this dtype.
     """
 
     omega: float = 5.0
@@ -63,6 +69,11 @@ class Settings:
     max_reg: int = 2
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
     model_scale: float = 1.1
+    dtype: str = "float64"
+
+    def __post_init__(self):
+        if self.dtype not in LEARNER_DTYPES:
+            raise ValueError(f"dtype must be one of {LEARNER_DTYPES}, got {self.dtype!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> Settings:
@@ -123,7 +134,7 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
     hyper["init_D"] = expand_init_D(hyper["init_D"], n)
     return jlwpr.make_params(
         3 * n, n, diag_only=True, norm_in=np.asarray(norm_in), norm_out=np.asarray(norm_out),
-        **hyper,
+        dtype=settings.dtype, **hyper,
     )
 
 
