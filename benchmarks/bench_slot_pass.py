@@ -79,7 +79,9 @@ def main(argv=None) -> int:
     def feature_major(b):  # made outside the timed call
         return b._replace(c=jnp.swapaxes(b.c, 1, 2), D=jnp.swapaxes(b.D, 1, 2))
 
-    same = lambda b: b  # noqa: E731
+    def same(b):
+        return b
+
     passes = {  # name: (pass at one store, blocks it reads, layout of the batch)
         "slot_sums": (lambda st, x: slot_sums(cfg, st, x, cutoff), ("c", "D", "lin"), same),
         "store_distances": (lambda st, x: store_distances(cfg, st, x), ("c", "D"), same),
