@@ -121,8 +121,63 @@ def _is_tracer(x: Any) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+#: The dtypes the learner runs in. float16 and bfloat16 cannot: init_S2 (1e-10) and the 1e-10
+#: floors of the statistics round to 0 there, so every prediction is 0/0 = NaN.
+DTYPES = ("float32", "float64")
+
+
+def check_dtype(dtype: Any) -> np.dtype:
+    """The state dtype ``dtype`` (None: JAX's default float), or ValueError with the reason.
+
+    Accepted: float32, and float64 when JAX's x64 mode is on (otherwise JAX would silently make
+    every array float32).
+    """
+    dt = jnp.dtype(jnp.result_type(float)) if dtype is None else jnp.dtype(dtype)
+    if dt.name in DTYPES:
+        if dt.itemsize == 8 and not jax.config.jax_enable_x64:
+            raise ValueError(
+                "dtype float64 needs JAX's x64 mode, which is off: enable it first "
+                "(jax.config.update('jax_enable_x64', True), or dynamics.runtime.configure())"
+            )
+        return dt
+    if jnp.issubdtype(dt, jnp.floating):
+        why = (f"{dt} is too narrow: init_S2 = 1e-10 and the 1e-10 floors of the statistics "
+               "round to 0, and every prediction would be NaN")
+    elif jnp.issubdtype(dt, jnp.complexfloating):
+        why = "LWPR is defined for real data"
+    else:
+        why = f"{dt} is not a float dtype"
+    raise ValueError(f"dtype must be one of {DTYPES}, got {dt}: {why}")
+
+
+def check_input_array(name: str, x: Any) -> None:
+    """Raise ValueError if ``x`` (an array, tracer or nested list) is not real numeric data.
+
+    Complex data would otherwise be cast to the state's float dtype, silently dropping the
+    imaginary part; strings and objects would fail deep inside JAX. Checks only the dtype, so
+    it costs nothing under ``jit`` (call it before converting ``x``).
+    """
+    dt = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+    dt = np.dtype(dt)
+    if jnp.issubdtype(dt, jnp.complexfloating):
+        raise ValueError(f"{name} must be real, got complex data (dtype {dt})")
+    if dt.kind not in "biuf" and not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"{name} must be a real numeric array, got dtype {dt}")
+
+
+def _real(name: str, v: Any) -> np.ndarray:
+    """``v`` as a float64 array, or ValueError naming ``name`` if it is not real numbers."""
+    if isinstance(v, str | bytes):
+        raise ValueError(f"{name} must be a number, got the string {v!r}")
+    a = np.asarray(v)
+    if a.dtype.kind not in "iuf":
+        what = "booleans" if a.dtype.kind == "b" else f"dtype {a.dtype}"
+        raise ValueError(f"{name} must be a real number or array of them, got {what}: {v!r}")
+    return a.astype(np.float64)
+
+
 def _scalar(name: str, v: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> float:
-    a = np.asarray(v, dtype=np.float64)
+    a = _real(name, v)
     if a.shape != ():
         raise ValueError(f"{name} must be a scalar, got shape {a.shape}")
     x = float(a)
@@ -138,7 +193,7 @@ def _scalar(name: str, v: Any, lo: float, hi: float, lo_open: bool, hi_open: boo
 
 
 def _positive_vector(name: str, v: Any, n: int) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64)
+    a = _real(name, v)
     if a.ndim == 0:
         a = np.full((n,), float(a))
     if a.shape != (n,):
@@ -155,7 +210,7 @@ def metric_from_init_D(init_D: Any, n_in: int, diag_only: bool) -> tuple[np.ndar
       ValueError: if D is not finite, not positive / not symmetric positive definite, or (with
         ``diag_only``) not diagonal.
     """
-    a = np.asarray(init_D, dtype=np.float64)
+    a = _real("init_D", init_D)
     if a.ndim == 0 or a.ndim == 1:
         d = _positive_vector("init_D", a, n_in)
         Dm = np.diag(d)
@@ -184,7 +239,7 @@ def metric_from_init_D(init_D: Any, n_in: int, diag_only: bool) -> tuple[np.ndar
 
 def alpha_from_init_alpha(init_alpha: Any, n_in: int, diag_only: bool) -> np.ndarray:
     """Validate ``init_alpha`` (scalar, (N,) for diagonal, or (N, N)) and return it metric-shaped."""
-    a = np.asarray(init_alpha, dtype=np.float64)
+    a = _real("init_alpha", init_alpha)
     if not np.all(np.isfinite(a)) or np.any(a <= 0):
         raise ValueError(f"init_alpha must be finite and > 0, got {a}")
     if a.ndim == 0:
@@ -205,7 +260,8 @@ def make_params(
       n_in: input dimension N.
       n_out: number of outputs.
       diag_only: whether the metric is diagonal (decides the metric shapes).
-      dtype: float dtype of the leaves (default: JAX's default float).
+      dtype: float dtype of the leaves (default: JAX's default float): float32, or float64
+        with JAX's x64 mode on (`check_dtype`).
       **hyper: any of ``init_D`` (scalar, (N,) or SPD (N, N)), ``init_alpha``, ``penalty``,
         ``w_gen``, ``w_prune``, ``meta_rate``, ``init_lambda``, ``final_lambda``, ``tau_lambda``,
         ``init_S2``, ``add_threshold``, ``norm_in`` (scalar or (N,)), ``norm_out`` (scalar or
@@ -215,15 +271,15 @@ def make_params(
       The validated parameters.
 
     Raises:
-      ValueError: on an unknown name, a wrong shape, a non-finite value or a value out of range.
+      ValueError: on an unknown name, a value that is not a real number (e.g. a string), a
+        wrong shape, a non-finite value, a value out of range or a dtype the learner cannot run
+        in (float16, bfloat16, integer, complex; float64 without x64).
     """
     unknown = set(hyper) - set(DEFAULTS)
     if unknown:
         raise ValueError(f"unknown LWPR hyperparameter(s): {sorted(unknown)}")
     h = {**DEFAULTS, **hyper}
-    dt = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
-    if not jnp.issubdtype(dt, jnp.floating):
-        raise ValueError(f"dtype must be a float dtype, got {dt}")
+    dt = check_dtype(dtype)
     D, M = metric_from_init_D(h["init_D"], n_in, diag_only)
     alpha = alpha_from_init_alpha(h["init_alpha"], n_in, diag_only)
     vals = dict(
@@ -269,6 +325,7 @@ def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
         if len(tail) and shape[len(shape) - len(tail) :] != tail:
             raise ValueError(f"params.{name} has shape {shape}; expected (..., {tail})")
     leaves = jax.tree_util.tree_leaves(params)
+    check_dtype(jnp.result_type(params.w_gen))
     if any(_is_tracer(x) for x in leaves):
         return  # traced (e.g. under vmap): values were validated by make_params
     if any(np.ndim(x) > len(want.get(k, ())) for k, x in params._asdict().items()):
