@@ -14,6 +14,7 @@ can replace the chain.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -49,6 +50,15 @@ def scale_by_transient() -> optax.GradientTransformationExtraArgs:
     return optax.GradientTransformationExtraArgs(init_fn, update_fn)
 
 
+def h_bound(dtype: Any) -> float:
+    """The bound h_max = √(finfo(dtype).max) on the IDBD memory terms (see `scale_by_lwpr_rate`)."""
+    return math.sqrt(float(jnp.finfo(dtype).max))
+
+
+def _nan_to_zero(a: jax.Array) -> jax.Array:
+    return jnp.where(jnp.isnan(a), jnp.zeros_like(a), a)
+
+
 def scale_by_lwpr_rate(
     init_alpha: jax.Array, *, meta: bool = False, meta_rate: jax.Array | float = 250.0
 ) -> optax.GradientTransformationExtraArgs:
@@ -59,12 +69,24 @@ def scale_by_lwpr_rate(
     IDBD (only if ``meta``)::
 
         b := clip(b − clip(meta_rate · g · h, −0.1, 0.1), −10, 10);  α := exp(b)
-        h := h · max(0, 1 − α T C) − α g
+        h := clip(h · max(0, 1 − α T C) − α g, −h_max, h_max),  h_max = √(largest finite float)
 
     Step::
 
         ΔM = α g;  if ΔM > 0.1 · max|M| (signed test): α := α/2 and the element is not updated,
         else the update is −ΔM.
+
+    Bounds (not in the reference, which overflows): where the curvature C is negative the factor
+    max(0, 1 − α T C) exceeds 1 and h grows geometrically; over a long time-ordered stream it
+    reaches ~1e18 in float64 and overflows to inf in float32 (~3e38), after which
+    meta_rate · g · h = 0 · inf = NaN poisons b, α and M, and the RF never activates again. h is
+    therefore clipped to ±h_max with h_max = √(finfo(dtype).max) (≈1.8e19 in float32, ≈1.3e154 in
+    float64), so that the products g · h, α T C · h stay finite or at worst ±inf, never 0 · inf.
+    The clip changes nothing that matters: b moves by clip(meta_rate · g · h, ±0.1), and for
+    |h| ≥ h_max that step is already ±0.1 for every |g| ≥ 0.1 / (meta_rate · h_max) (≈2e-23 in
+    float32); float64 runs never reach the bound. As a last guard a NaN step (a non-finite
+    gradient) is taken as 0 for b and h, and a non-finite ΔM leaves that element of M (and its
+    rate) unchanged: a finite metric stays finite.
 
     Args:
       init_alpha: initial rates, broadcastable to M.
@@ -88,16 +110,19 @@ def scale_by_lwpr_rate(
         g = updates
         alpha, b, h = state
         if meta:
-            aux = jnp.clip(meta_rate * g * h, -0.1, 0.1)
+            h_max = h_bound(h.dtype)
+            aux = jnp.clip(_nan_to_zero(meta_rate * g * h), -0.1, 0.1)
             b = jnp.clip(b - aux, -10.0, 10.0)
             alpha = jnp.exp(b)
             curv = jnp.zeros_like(g) if curvature is None else curvature
             h = h * jnp.maximum(0.0, 1.0 - alpha * transient * curv) - alpha * g
+            h = jnp.clip(_nan_to_zero(h), -h_max, h_max)
         delta = alpha * g
         max_m = jnp.max(jnp.abs(params))
         reject = delta > 0.1 * max_m
-        alpha = jnp.where(reject, 0.5 * alpha, alpha)
-        out = jnp.where(reject, jnp.zeros_like(delta), -delta)
+        bad = ~jnp.isfinite(delta)
+        alpha = jnp.where(reject & ~bad, 0.5 * alpha, alpha)
+        out = jnp.where(reject | bad, jnp.zeros_like(delta), -delta)
         return out, LWPRRateState(alpha=alpha, b=b, h=h)
 
     return optax.GradientTransformationExtraArgs(init_fn, update_fn)
