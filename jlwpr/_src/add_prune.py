@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -177,7 +178,10 @@ def write_new(
     """Write one new RF per output into that output's first free slot, where ``do`` (spec §8).
 
     Cost O(n_out · size of one RF). When an output's capacity is full nothing is overwritten and
-    the RF is refused.
+    the RF is refused. An RF with any non-finite float (a NaN or infinite centre, intercept,
+    slope or metric, e.g. from a prior or its Jacobian that is not finite at x) is rejected:
+    not written (once written it would make every later prediction of its output NaN) and
+    not counted as refused (more capacity would not help); `rejected` gives its count.
 
     Args:
       cfg: configuration.
@@ -187,14 +191,38 @@ def write_new(
       do: (n_out,) whether to create.
 
     Returns:
-      (store', written, refused), the flags of shape (n_out,).
+      (store', written, refused), the flags of shape (n_out,): written, and refused because
+      the capacity was full (a non-finite RF where ``do`` is neither).
     """
     slot, has_free = kernels.first_free(active)
-    written = do & has_free
+    rows = layout(cfg).pack(rf, store.f.dtype)
+    finite = finite_rows(rows)
+    written = do & has_free & finite
     g = slot + jnp.arange(cfg.n_out, dtype=jnp.int32) * cfg.capacity
     g = jnp.where(written, g, cfg.n_out * cfg.capacity)  # out of bounds: dropped
-    rows = layout(cfg).pack(rf, store.f.dtype)
     return put_rows(store, g, rows, drop=True), written, do & ~has_free
+
+
+def rejected(do: jax.Array, written: jax.Array, refused: jax.Array) -> jax.Array:
+    """The int32 count (per output) of new RFs that `write_new` rejected as non-finite: due,
+    not refused for capacity, and not written (for ``n_rejected``)."""
+    return (do & ~written & ~refused).astype(jnp.int32)
+
+
+def count_rejected(state: Any, do: jax.Array, written: jax.Array, refused: jax.Array) -> Any:
+    """``state`` (an `LWPRState`) with `rejected` added to its ``n_rejected`` counter.
+
+    Transitional: a state type without the counter is returned unchanged.
+    """
+    if "n_rejected" not in type(state)._fields:
+        return state
+    return state._replace(n_rejected=state.n_rejected + rejected(do, written, refused))
+
+
+def finite_rows(rows: RFStore) -> jax.Array:
+    """Whether every float of each packed RF row is finite, shape of the rows' leading axes."""
+    ok = [jnp.all(jnp.isfinite(a), axis=-1) for a in (rows.f, rows.c, rows.D, rows.lin)]
+    return functools.reduce(jnp.logical_and, ok)
 
 
 def template_or_init(

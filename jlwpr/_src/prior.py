@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import add_prune, kernels
+from .params import check_input_array
 from .predict import _predict_one, predict_store, slot_sums, weighted_mean
 from .state import LWPRState, store_distances
 from .update import update_impl
@@ -64,7 +65,9 @@ def create_from_prior(
     Intercept b = f̂(x)/norm_out and slope g_j = ∂f̂/∂x_j(x) · norm_in_j / norm_out (spec §9), the
     Jacobian computed by ``jax.jacfwd`` or ``jax.jacrev`` only when some output creates an RF.
     The RF is trustworthy from birth (it predicts the prior's model, which needs no data); its
-    metric is init_D with learning rates init_alpha. A full output refuses and counts it.
+    metric is init_D with learning rates init_alpha. A full output refuses and counts it
+    (``n_refused``); where f̂ or its Jacobian is not finite at x the RF is rejected and counted
+    in ``n_rejected`` (it would make every later prediction of its output NaN).
 
     Args:
       state: the model; x: (n_in,) raw input; prior: x -> y, (n_in,) -> (n_out,).
@@ -114,11 +117,13 @@ def _create(state, x, xn, qmin, prior, kappa, jacobian, allow):
     slot, _ = kernels.first_free(active)
     new = written[:, None] & (jnp.arange(cfg.capacity, dtype=jnp.int32)[None, :] == slot[:, None])
     state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32))
+    state = add_prune.count_rejected(state, do, written, refused)
     return state, new, b
 
 
 def _as_input(state: LWPRState, x: Any) -> jax.Array:
     cfg = state.config
+    check_input_array("x", x)
     x = jnp.asarray(x, state.params.w_gen.dtype)
     if x.shape != (cfg.n_in,):
         raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
@@ -213,6 +218,7 @@ def _predict_impl(state, x, cutoff, kappa, *, prior, mode, jacobian):
 
 def _update_impl(state, x, y, kappa, *, prior, mode, jacobian):
     x = _as_input(state, x)
+    check_input_array("y", y)
     y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
     if prior is None:
         return update_impl(state, x, y)
@@ -234,6 +240,8 @@ def _update_impl(state, x, y, kappa, *, prior, mode, jacobian):
 
 def _fit_impl(state, X, Y, kappa, **static):
     dt = state.params.w_gen.dtype
+    check_input_array("X", X)
+    check_input_array("Y", Y)
     X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
     if Y.ndim == 1:
         Y = Y[:, None]
