@@ -4,28 +4,56 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .state import LWPRState, init
+from .params import make_config
+from .state import LWPRState, empty_store, init
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 _LIN_LEAF = 4  #: index of ``store.lin`` among the leaves (format 1 files lack it)
+_OWN = ("store", "params", "config")  #: the fields that are not counters
+
+
+def _field_leaves(state: LWPRState) -> list[tuple[str, int]]:
+    """(name, number of leaves) of every field of the state, in order."""
+    return [(k, len(jax.tree_util.tree_leaves(getattr(state, k)))) for k in state._fields]
+
+
+def _target(path: str | os.PathLike) -> str:
+    """The file ``save`` writes (``.npz`` appended as numpy does); refuses a directory."""
+    p = os.fspath(path)
+    if os.path.isdir(p):
+        raise ValueError(f"save: {p!r} is a directory; give a file name such as {p!r}/model.npz")
+    if not p.endswith(".npz"):
+        p += ".npz"
+    if os.path.isdir(p):
+        raise ValueError(f"save: {p!r} is a directory")
+    return p
 
 
 def save(path: str | os.PathLike, state: LWPRState) -> None:
     """Write ``state`` to ``path`` (an ``.npz`` holding every leaf bit-exactly and the config).
 
+    The file is written to a temporary file in the same folder and moved over ``path`` in one
+    ``os.replace``: a process killed while saving leaves the previous file (or none), never a
+    partial one.
+
     Args:
-      path: file name (``.npz`` is appended by numpy if missing).
+      path: file name (``.npz`` is appended if missing, as numpy does).
       state: the model (possibly with leading batch axes on its leaves).
+
+    Raises:
+      ValueError: if ``path`` is an existing directory.
 
     A custom ``metric_optimizer`` (a Python callable) is not stored: the file records that one
     was used, and :func:`load` then needs it again.
     """
+    target = _target(path)
     cfg = state.config
     leaves, treedef = jax.tree_util.tree_flatten(state)
     meta = dict(
@@ -35,17 +63,55 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
         custom_metric_optimizer=cfg.metric_optimizer is not None,
         dtype=str(jnp.result_type(state.params.w_gen)),
         n_leaves=len(leaves),
+        fields=_field_leaves(state),
         treedef=str(treedef),
     )
     arrays = {f"leaf_{i:04d}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
-    np.savez(path, __meta__=np.asarray(json.dumps(meta)), **arrays)
+    folder = os.path.dirname(os.path.abspath(target))
+    fd, tmp = tempfile.mkstemp(prefix=".jlwpr-", suffix=".npz.tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, __meta__=np.asarray(json.dumps(meta)), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
+    p = os.fspath(path)
+    try:
+        f = np.load(p, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        raise ValueError(f"{p!r} is not a jlwpr model file (not a readable .npz): {err}") from err
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{p!r} is not a jlwpr model file (a .npy array, not an .npz)")
+    with f:
+        if "__meta__" not in f.files:
+            raise ValueError(f"{p!r} is not a jlwpr model file (no __meta__ record)")
+        try:
+            meta = json.loads(str(f["__meta__"]))
+        except ValueError as err:
+            raise ValueError(f"{p!r} is not a jlwpr model file (bad __meta__)") from err
+        if not isinstance(meta, dict) or meta.get("library", "jlwpr") != "jlwpr":
+            raise ValueError(f"{p!r} is not a jlwpr model file")
+        version = meta.get("format_version")
+        if version not in (1, 2, FORMAT_VERSION):
+            raise ValueError(f"unsupported jlwpr file format {version}")
+        leaves = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
+    return meta, leaves
 
 
 def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
     """Read a model written by :func:`save`; ``load(save(s))`` is bit-identical to ``s``.
 
     Files of format 1 (before ``linear_cache``, whose store has no ``lin`` block) are read
-    too, as models without the cache.
+    too, as models without the cache; so are files written before a counter was added to
+    `LWPRState` (formats 1 and 2 by position, format 3 by field name): the missing counter
+    starts at zero.
 
     Args:
       path: the ``.npz`` file.
@@ -55,30 +121,70 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
       The model.
 
     Raises:
-      ValueError: on an unknown format version or a structure mismatch.
+      ValueError: on a file that is not a jlwpr model, an unknown format version, a model in
+        float64 while JAX's x64 mode is off, or a structure mismatch.
     """
-    with np.load(path, allow_pickle=False) as f:
-        meta = json.loads(str(f["__meta__"]))
-        version = meta.get("format_version")
-        if version not in (1, FORMAT_VERSION):
-            raise ValueError(f"unsupported jlwpr file format {version}")
-        leaves = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
+    meta, leaves = _read(path)
+    version = meta["format_version"]
     if version == 1:  # no store.lin block: a model without linear_cache, whose block is empty
         leaves.insert(_LIN_LEAF, np.zeros(leaves[0].shape[:-1] + (0,), leaves[0].dtype))
     c = dict(meta["config"])
     if meta["custom_metric_optimizer"] and metric_optimizer is None:
         raise ValueError("this model used a custom metric_optimizer: pass it to load()")
-    dtype = jnp.dtype(meta["dtype"])
-    template = init(
-        c.pop("n_in"), c.pop("n_out"), metric_optimizer=metric_optimizer, dtype=dtype, **c
-    )
-    t_leaves, treedef = jax.tree_util.tree_flatten(template)
-    if len(t_leaves) != len(leaves):
-        raise ValueError("file does not match the model structure")
+    dtype = np.dtype(meta["dtype"])
+    if dtype.itemsize == 8 and not jax.config.jax_enable_x64:
+        raise ValueError(
+            f"this model was saved in {dtype}, but JAX's x64 mode is off "
+            "(jax_enable_x64=False), so its arrays would be silently cast to float32: enable x64 "
+            "first (jax.config.update('jax_enable_x64', True), or dynamics.runtime.configure())"
+        )
+    cfg = make_config(metric_optimizer=metric_optimizer, **c)
+    # the counters' shapes from `init`, the store's from the saved config
+    template = init(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only,
+                    metric_optimizer=metric_optimizer, dtype=dtype)
+    template = template._replace(store=empty_store(cfg, template.params, dtype), config=cfg)
+    parts = _by_field(meta, leaves, template)
     out = []
-    for t, a in zip(t_leaves, leaves, strict=True):
-        t_shape = np.shape(t)
-        if a.shape[a.ndim - len(t_shape) :] != t_shape or a.dtype != np.asarray(t).dtype:
-            raise ValueError(f"leaf shape/dtype mismatch: {a.shape} {a.dtype} vs {t_shape}")
-        out.append(jnp.asarray(a))
-    return jax.tree_util.tree_unflatten(treedef, out)
+    for name in template._fields:
+        if name == "config":
+            out.append(cfg)
+            continue
+        t_leaves, t_def = jax.tree_util.tree_flatten(getattr(template, name))
+        got = parts.get(name)
+        if got is None:  # a counter this file predates: zero, with the file's batch axes
+            batch = parts["n_data"][0].shape
+            got = [np.zeros(batch + np.shape(t), np.asarray(t).dtype) for t in t_leaves]
+        if len(got) != len(t_leaves):
+            raise ValueError(f"file does not match the model structure (field {name})")
+        for t, a in zip(t_leaves, got, strict=True):
+            t_shape = np.shape(t)
+            if a.shape[a.ndim - len(t_shape) :] != t_shape or a.dtype != np.asarray(t).dtype:
+                raise ValueError(
+                    f"{name}: leaf shape/dtype mismatch: {a.shape} {a.dtype} vs {t_shape}"
+                )
+        out.append(jax.tree_util.tree_unflatten(t_def, [jnp.asarray(a) for a in got]))
+    return LWPRState(*out)
+
+
+def _by_field(meta: dict, leaves: list[np.ndarray], template: LWPRState) -> dict[str, list]:
+    """The file's leaves grouped by state field: by the recorded names (format 3), else by
+    position in the template's field order (older files; trailing counters may be missing)."""
+    fields = meta.get("fields") if meta["format_version"] >= 3 else None
+    if fields is None:
+        fields, left = [], len(leaves)
+        for name, n in _field_leaves(template):
+            if name != "config" and left > 0:
+                fields.append((name, n))
+                left -= n
+        if left != 0:
+            raise ValueError("file does not match the model structure")
+    out, i = {}, 0
+    for name, n in fields:
+        out[name] = leaves[i : i + n]
+        i += n
+    if i != len(leaves):
+        raise ValueError("file does not match the model structure")
+    missing = [k for k in template._fields if k not in out and k != "config"]
+    if any(k in _OWN for k in missing):
+        raise ValueError(f"file does not match the model structure (no {missing})")
+    return out
