@@ -7,10 +7,12 @@ devices (a 1-D mesh and `NamedSharding`): on a CPU split into host devices
 (``--xla_force_host_platform_device_count``, `dynamics.runtime.host_devices`) every core learns
 its share of the outputs.
 
-The split model learns what the whole one does, with one exception: a sample whose y is not
-finite in some outputs is skipped only by the groups that hold those outputs (the whole model
-skips it for all). The merged ``n_data`` is then the smallest of the groups', ``n_skipped`` the
-largest.
+The split model learns what the whole one does. A sample with a non-finite entry in x or in any
+output's y is skipped by the whole model; `fit_parallel` therefore marks such a sample's x
+non-finite for every group, so that all groups skip it and the merged counters equal `fit`'s
+(the sample counted once in ``n_skipped``). A split model fitted by hand (``vmap(fit)`` over the
+groups) skips a sample only in the groups whose y is not finite; `merge_outputs` then takes the
+smallest ``n_data`` and the largest ``n_skipped`` of the groups.
 """
 
 from __future__ import annotations
@@ -24,10 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .params import check_input_array
 from .state import LWPRState
 from .update import _check_xy, fit
 
-_PER_OUTPUT = ("n_refused", "n_pruned", "n_saturated")
+_WHOLE = ("store", "params", "n_data", "n_skipped", "config")  #: not per-output counters
+
+
+def _per_output(state: LWPRState) -> tuple[str, ...]:
+    """The per-output (n_out,) counters of the state (n_refused, n_pruned, ...)."""
+    return tuple(k for k in state._fields if k not in _WHOLE)
 
 
 def _check_unbatched(state: LWPRState) -> None:
@@ -58,7 +66,7 @@ def split_outputs(state: LWPRState, groups: int) -> LWPRState:
     )
     params = jax.tree_util.tree_map(stack, state.params)
     params = params._replace(norm_out=state.params.norm_out.reshape(groups, per))
-    counters = {k: getattr(state, k).reshape(groups, per) for k in _PER_OUTPUT}
+    counters = {k: getattr(state, k).reshape(groups, per) for k in _per_output(state)}
     return state._replace(
         store=store,
         params=params,
@@ -77,7 +85,7 @@ def merge_outputs(stacked: LWPRState) -> LWPRState:
     )
     params = jax.tree_util.tree_map(lambda a: a[0], stacked.params)
     params = params._replace(norm_out=stacked.params.norm_out.reshape(-1))
-    counters = {k: getattr(stacked, k).reshape(-1) for k in _PER_OUTPUT}
+    counters = {k: getattr(stacked, k).reshape(-1) for k in _per_output(stacked)}
     return stacked._replace(
         store=store,
         params=params,
@@ -115,7 +123,9 @@ def fit_parallel(
     """`fit` with the outputs split over ``devices`` (default: all of `jax.devices()`).
 
     The outputs are split into G = `groups_for`(n_out, len(devices)) groups, one per device;
-    with one device this is `fit`. Compiled once per device set and model shape.
+    with one device this is `fit`. Compiled once per device set and model shape. As in `fit`, a
+    sample with any non-finite entry in x or y is skipped by every output and counted once in
+    ``n_skipped``.
 
     Args:
       state: an unbatched model.
@@ -123,9 +133,14 @@ def fit_parallel(
 
     Returns:
       (state, Yp): the merged model and the (T, n_out) a-posteriori predictions.
+
+    Raises:
+      ValueError: on a batched model, complex or non-numeric data or mismatched shapes.
     """
     _check_unbatched(state)
     cfg = state.config
+    check_input_array("X", X)
+    check_input_array("Y", Y)
     X, Y = jnp.asarray(X), jnp.asarray(Y)
     if Y.ndim == 1:
         Y = Y[:, None]
@@ -138,6 +153,9 @@ def fit_parallel(
     groups = groups_for(cfg.n_out, len(devices))
     if groups == 1:
         return fit(state, X, Y)
+    # a sample non-finite anywhere is skipped by every group, as by the whole model
+    ok = jnp.all(jnp.isfinite(X), 1) & jnp.all(jnp.isfinite(Y), 1)
+    X = jnp.where(ok[:, None], X, jnp.nan)
     Yg = jnp.moveaxis(Y.reshape(Y.shape[0], groups, -1), 1, 0)
     out, Yp = _sharded_fit(devices[:groups])(split_outputs(state, groups), X, Yg)
     return merge_outputs(out), jnp.moveaxis(Yp, 0, 1).reshape(Y.shape)
