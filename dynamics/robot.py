@@ -145,7 +145,8 @@ def perturb(
 
     Args:
       robot: the nominal robot (unbatched).
-      scale: systematic factor (> 0).
+      scale: systematic factor (> 0), one number; may be traced (under ``jit``/``vmap``, where
+        its value is not checked).
       key: a PRNG key for the random variant; requires ``spread``.
       spread: relative half-width of the random factors, in [0, 1).
 
@@ -158,7 +159,14 @@ def perturb(
     if scale is not None:
         if spread is not None:
             raise ValueError("perturb: `spread` is only used with `key`.")
-        if not np.isfinite(scale) or scale <= 0:
+        if isinstance(scale, str | bytes) or np.ndim(scale) != 0:
+            raise ValueError(
+                f"perturb: scale must be one number, got {scale!r}; for a batch of scales map "
+                "over them: jax.vmap(lambda s: perturb(robot, scale=s))(jnp.asarray(scales))."
+            )
+        if isinstance(scale, jax.core.Tracer):  # under jit/vmap: its value is not known here
+            scale = jnp.asarray(scale, robot.m.dtype)
+        elif not np.isfinite(scale) or scale <= 0:
             raise ValueError(f"perturb: scale must be a positive finite number, got {scale}.")
         return robot._replace(**{f: getattr(robot, f) * scale for f in _DYNAMIC_FIELDS})
     if spread is None or not (0.0 <= float(spread) < 1.0):
