@@ -19,6 +19,7 @@ Example (27 configurations, slow stage of the quick protocol, native plant)::
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -32,9 +33,47 @@ DEFAULT_GRID = dict(
 
 def _floats(text: str) -> list[float]:
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
+        out = [float(v) for v in text.split(",") if v.strip()]
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected at least one number, got {text!r}")
+    return out
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from err
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {n}")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return x
+
+
+def _priors(text: str) -> list[str]:
+    from dynamics.priors import PRIOR_KINDS
+
+    out = list(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
+    if not out or any(v not in PRIOR_KINDS for v in out):
+        raise argparse.ArgumentTypeError(f"expected comma-separated prior kinds of "
+                                         f"{PRIOR_KINDS}, got {text!r}")
+    return out
+
+
+def _env_int(name: str) -> int | None:
+    v = os.environ.get(name)
+    return None if v in (None, "") else int(v)
 
 
 def _init_Ds(text: str) -> list:
@@ -50,6 +89,8 @@ def _init_Ds(text: str) -> list:
         if len(vals) not in (1, 3):
             raise argparse.ArgumentTypeError(f"init_D {item!r}: one value or three (q:qd:qdd)")
         out.append(vals[0] if len(vals) == 1 else tuple(vals))
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected at least one init_D value, got {text!r}")
     return out
 
 
@@ -69,43 +110,66 @@ def parse_args(argv=None):
                    help=f"default {DEFAULT_GRID['init_alpha']}")
     p.add_argument("--penalty", type=_floats, default=None, help="default: the base settings'")
     p.add_argument("--kappa", type=_floats, default=None, help="default: the base settings'")
-    p.add_argument("--prior", default="full",
+    p.add_argument("--prior", type=_priors, default=["full"],
                    help="comma-separated prior kinds (full, rbd, gravity, none)")
-    p.add_argument("--random", type=int, default=None, metavar="N",
+    p.add_argument("--random", type=_positive_int, default=None, metavar="N",
                    help="random search of N configurations instead of the grid")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=None,
+    p.add_argument("--chunk", type=_positive_int, default=None,
                    help="configurations per compiled call (rounded up to a multiple of the "
                         "device count; bounds memory); default: one per device on a CPU, "
                         "8 per device on an accelerator")
     p.add_argument("--config", default=None, help="base settings JSON (sweeps.settings)")
     p.add_argument("--out", default=os.path.join("results", "sweep"))
     p.add_argument("--fresh", action="store_true", help="discard the results in --out")
-    p.add_argument("--diverge-at", type=float, default=None,
+    p.add_argument("--diverge-at", type=_positive_float, default=None,
                    help="flag errors above this (default 30 deg; stream: nMSE 10)")
-    p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1,
+    p.add_argument("--cpu-devices", type=_positive_int, default=os.cpu_count() or 1,
                    help="split the CPU into N host devices so that N shards run in parallel "
                         "(default: one per core; ignored by accelerator backends)")
     p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() (multi-machine; env-configured)")
+                   help="call jax.distributed.initialize(): one process per host (or per "
+                        "device group); process 0 writes --out (docs/sweep_notes.md)")
+    p.add_argument("--coordinator", default=os.environ.get("JLWPR_COORDINATOR"),
+                   metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (env JLWPR_COORDINATOR; "
+                        "default: what JAX detects, e.g. under SLURM)")
+    p.add_argument("--num-processes", type=_positive_int,
+                   default=_env_int("JLWPR_NUM_PROCESSES"),
+                   help="with --distributed: number of processes (env JLWPR_NUM_PROCESSES)")
+    p.add_argument("--process-id", type=int, default=_env_int("JLWPR_PROCESS_ID"),
+                   help="with --distributed: this process's index, 0 writes the results "
+                        "(env JLWPR_PROCESS_ID)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    given = [a for a in ("coordinator", "num_processes", "process_id")
+             if getattr(args, a) is not None]
+    if given and not args.distributed:
+        p.error("--coordinator, --num-processes and --process-id (or their JLWPR_* environment "
+                "variables) need --distributed")
+    if args.distributed and given and len(given) < 3:
+        p.error("--distributed: give all of --coordinator, --num-processes and --process-id, "
+                "or none (then JAX detects the cluster)")
+    if args.process_id is not None and not 0 <= args.process_id < args.num_processes:
+        p.error(f"--process-id must lie in [0, {args.num_processes}), got {args.process_id}")
+    return args
 
 
 def configurations(args) -> list[dict]:
     """The configurations the arguments ask for."""
     from sweeps.sweep import grid, random_search
 
-    priors = [v for v in args.prior.split(",") if v]
+    priors = args.prior
     if args.random is not None:
         axes = ["w_gen", "init_D", "init_alpha"] + [
             a for a in ("penalty", "kappa") if getattr(args, a) is not None]
         return random_search(args.random, args.seed, axes=axes, priors=priors)
     axes = dict(
-        w_gen=args.w_gen or _floats(DEFAULT_GRID["w_gen"]),
-        init_D=args.init_D or _init_Ds(DEFAULT_GRID["init_D"]),
-        init_alpha=args.init_alpha or _floats(DEFAULT_GRID["init_alpha"]),
+        w_gen=_floats(DEFAULT_GRID["w_gen"]) if args.w_gen is None else args.w_gen,
+        init_D=_init_Ds(DEFAULT_GRID["init_D"]) if args.init_D is None else args.init_D,
+        init_alpha=(_floats(DEFAULT_GRID["init_alpha"]) if args.init_alpha is None
+                    else args.init_alpha),
         prior=priors,
     )
     for a in ("penalty", "kappa"):
@@ -114,8 +178,15 @@ def configurations(args) -> list[dict]:
     return grid(**axes)
 
 
-def run(args) -> dict:
-    """Run the sweep of ``args``; returns the JSON summary (``sweep.json``)."""
+def run(args) -> dict | None:
+    """Run the sweep of ``args``; returns the JSON summary (``sweep.json``), or None in a
+    process other than process 0 (which alone writes and summarises).
+
+    Raises:
+      InputError: on bad settings, configurations or results folder, before anything compiles.
+    """
+    import contextlib
+
     from dynamics.runtime import configure, host_devices
 
     host_devices(args.cpu_devices)
@@ -123,32 +194,40 @@ def run(args) -> dict:
     import jax
 
     if args.distributed:
-        jax.distributed.initialize()
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
     from sweeps import sweep_report as rep
     from sweeps.experiment import experiment
-    from sweeps.settings import Settings
-    from sweeps.sweep import UNITS, best_row, protocol_task, run_sweep
+    from sweeps.settings import InputError, Settings
+    from sweeps.sweep import UNITS, best_row, protocol_task, run_sweep, sweep_lock
 
     t0 = time.time()
-    settings = Settings.from_json(args.config)
+    settings = Settings.from_json(args.config).check(args.config)
     task = protocol_task(args.protocol, args.stage, kind=args.task, plant=args.plant,
                          mode=args.mode, diverge_at=args.diverge_at)
-    cfgs = configurations(args)
+    try:
+        cfgs = configurations(args)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    writer = jax.process_index() == 0
     exp = experiment(settings)
     chunk = args.chunk or (1 if jax.default_backend() == "cpu" else 8) * jax.device_count()
-    res = run_sweep(exp, task, cfgs, args.out, chunk=chunk, fresh=args.fresh,
-                    progress=not args.no_progress)
-    best = best_row(res.rows)
-    sim_s = sum(task.cycles(s) * exp.t_cycle[s] for s in task.stages)
-    summary = dict(devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
-                   sim_s_per_config=sim_s, total_wall_s=time.time() - t0)
-    if res.n_computed:
-        summary["throughput"] = res.n_computed * sim_s / res.run_s
-    summary = rep.write_results(args.out, res, settings, best, summary)
+    with sweep_lock(args.out) if writer else contextlib.nullcontext():
+        res = run_sweep(exp, task, cfgs, args.out, chunk=chunk, fresh=args.fresh,
+                        progress=not args.no_progress, lock=False)
+        if not writer:
+            return None
+        best = best_row(res.rows)
+        sim_s = sum(task.cycles(s) * exp.t_cycle[s] for s in task.stages)
+        summary = dict(devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
+                       processes=jax.process_count(), sim_s_per_config=sim_s,
+                       total_wall_s=time.time() - t0)
+        if res.n_computed:
+            summary["throughput"] = res.n_computed * sim_s / res.run_s
+        summary = rep.write_results(args.out, res, settings, best, summary)
     units = UNITS[task.kind]
     summary["markdown"] = rep.top_table(res.rows, task.stages, units)
-    if not args.no_figures and jax.process_index() == 0:
+    if not args.no_figures:
         for prior in dict.fromkeys(r["prior"] for r in res.rows):
             rows = [r for r in res.rows if r["prior"] == prior]
             rep.fig_heatmaps(os.path.join(args.out, f"heatmap_{prior}.png"), rows, units,
@@ -183,8 +262,17 @@ def print_summary(summary: dict, out: str) -> None:
 
 def main(argv=None) -> int:
     """Console entry point (``jlwpr-grid``)."""
+    from sweeps.settings import InputError
+
     args = parse_args(argv)
-    summary = run(args)
+    try:
+        summary = run(args)
+    except InputError as err:
+        print(f"python -m sweeps.grid: error: {err}", file=sys.stderr)
+        return 2
+    if summary is None:
+        print("done; process 0 writes the results")
+        return 0
     print_summary(summary, args.out)
     return 0
 

@@ -13,7 +13,6 @@ to Table 2's slow stage and its fast stage (the same numbers as two separate run
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -37,6 +36,60 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+MODES = ("taylor", "residual")
+
+
+def controller_names(text: str) -> list[str]:
+    """The LWPR controllers of ``--controllers`` (``prior`` or ``prior-residual``), validated.
+
+    Raises:
+      InputError: on an unknown prior kind or mode.
+    """
+    from dynamics.priors import PRIOR_KINDS
+    from sweeps.settings import InputError
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    for n in names:
+        prior, _, mode = n.partition("-")
+        if prior not in PRIOR_KINDS or (mode or "taylor") not in MODES:
+            raise InputError(f"unknown controller {n!r} in --controllers: a prior kind of "
+                             f"{PRIOR_KINDS}, optionally with the suffix -residual")
+    return list(dict.fromkeys(names))
+
+
+def check_out(path: str) -> None:
+    """Create the results folder and check that files can be written there.
+
+    Raises:
+      InputError: if it cannot be created or written.
+    """
+    import tempfile
+
+    from sweeps.settings import InputError
+
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write_check_"):
+            pass
+    except OSError as err:
+        raise InputError(f"cannot write the results folder {path}: "
+                         f"{err.strerror or err}") from None
+
+
+def prepare(args):
+    """Validate every input and create ``--out``, before any work; returns the `Settings`.
+
+    Raises:
+      InputError: on a bad setting, controller name or results folder.
+    """
+    from sweeps.settings import Settings
+
+    settings = Settings.from_json(args.config).check(args.config)
+    controller_names(args.controllers)
+    check_out(args.out)
+    return settings
+
+
 def _loop_configs(names, plant):
     from sweeps.closed_loop import LoopConfig
 
@@ -47,11 +100,41 @@ def _loop_configs(names, plant):
     return cfgs
 
 
+def write_outputs(out: str, protocols, results: dict, summary: dict) -> list[str]:
+    """The tables and ``summary.json`` of the controllers run so far (atomic writes); returns the
+    Markdown tables. ``summary`` gets ``tables`` and ``diverged`` (controller -> reason)."""
+    from sweeps import report
+    from sweeps.protocol import DIVERGE_DEG
+
+    titles = {"table1": "Table 1: full prior", "table2": "Table 2: gravity-only prior"}
+    mds, rows_all, diverged = [], {}, {}
+    for p in protocols:
+        rows = report.table_rows(p.name, results[p.name], p)
+        rows_all[p.name] = rows
+        mds.append(report.write_table(out, p.name, rows, titles[p.name]))
+        for r in rows:
+            if r["status"] != "ok":
+                diverged.setdefault(r["controller"], f"{p.name}: {r['reason']}")
+    summary.update(tables=rows_all, diverged=diverged, diverge_at_deg=DIVERGE_DEG)
+    report.write_json(os.path.join(out, "summary.json"), summary)
+    return mds
+
+
 def run(args) -> dict:
-    """Run the experiment of ``args`` (see `parse_args`); returns the summary dict."""
+    """Run the experiment of ``args`` (see `parse_args`); returns the summary dict.
+
+    Every input is validated and ``--out`` created first (`prepare`); the tables and
+    ``summary.json`` are rewritten after every controller (``complete`` false until the end),
+    so an interrupted run keeps the controllers it finished.
+
+    Raises:
+      InputError: on bad input, before any work.
+    """
     from dynamics.runtime import configure
 
     configure(threads=1)  # single closed loops: one intra-op thread (unless NPROC is set)
+    t_start = time.time()
+    settings = prepare(args)
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -61,11 +144,9 @@ def run(args) -> dict:
     from sweeps import report
     from sweeps.closed_loop import Reference, make_closed_loop
     from sweeps.experiment import experiment
-    from sweeps.settings import Settings, init_lwpr
+    from sweeps.settings import init_lwpr
     from sweeps.trajectory import tool_position
 
-    t_start = time.time()
-    settings = Settings.from_json(args.config)
     exp = experiment(settings)
     robot, model, refs, t_cycle = exp.robot, exp.model, exp.refs, exp.t_cycle
     slow, fast, slow_path = exp.traj["slow"], exp.traj["fast"], exp.paths["slow"]
@@ -76,13 +157,30 @@ def run(args) -> dict:
     protocols = proto.PROTOCOLS[kind]
     (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
     chunk = fast.q.shape[0]
-    names = [n for n in args.controllers.split(",") if n]
+    names = controller_names(args.controllers)
     cfgs = _loop_configs(names, args.plant)
 
     total = 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
     bar = tqdm(total=total, unit="cycle", disable=args.no_progress, file=sys.stdout)
     results = {p.name: {} for p in protocols}
     rfs, t_switch, qlogs, timing = {}, {}, {}, {}
+
+    def summary(complete: bool) -> dict:
+        return dict(
+            protocol=kind, plant=args.plant, settings=settings.to_dict(), complete=complete,
+            controllers=[c.name for c in cfgs], done=list(timing),
+            protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
+                                    eval_cycles=p.eval_cycles()) for p in protocols},
+            gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
+            norm_in=norm_in.tolist(), norm_out=norm_out.tolist(),
+            timing=timing, total_wall_s=time.time() - t_start,
+            rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
+                          for k, r in results[p.name].items()} for p in protocols},
+            final_rfs={k: np.asarray(v[-1]).tolist() for k, v in rfs.items()},
+            machine=dict(python=platform.python_version(), jax=jax.__version__,
+                         cpus=os.cpu_count(), backend=jax.default_backend()),
+        )
+
     for cfg in cfgs:
         name = cfg.name
         bar.set_description(name)
@@ -129,16 +227,9 @@ def run(args) -> dict:
             sim = max(s1, s2) * t_cycle["slow"] + (f1 + f2) * t_cycle["fast"]
         wall = time.time() - t0
         timing[name] = dict(compile_s=t_compile, run_s=wall, sim_s=sim, realtime=sim / wall)
+        write_outputs(args.out, protocols, results, summary(complete=False))
     bar.close()
 
-    os.makedirs(args.out, exist_ok=True)
-    mds = []
-    titles = {"table1": "Table 1: full prior", "table2": "Table 2: gravity-only prior"}
-    rows_all = {}
-    for p in protocols:
-        rows = report.table_rows(p.name, results[p.name], p)
-        rows_all[p.name] = rows
-        mds.append(report.write_table(args.out, p.name, rows, titles[p.name]))
     if not args.no_figures:
         curves = {}
         main = "lwpr-full"
@@ -158,23 +249,9 @@ def run(args) -> dict:
         if rfs:
             report.fig_rfs(os.path.join(args.out, "rfs.png"), rfs, 40 * dt, t_switch,
                            "RFs over time (slow, then fast at the dotted line)")
-    summary = dict(
-        protocol=kind, plant=args.plant, settings=settings.to_dict(),
-        protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
-                                eval_cycles=p.eval_cycles()) for p in protocols},
-        gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
-        norm_in=norm_in.tolist(), norm_out=norm_out.tolist(),
-        timing=timing, total_wall_s=time.time() - t_start,
-        rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
-                      for k, r in results[p.name].items()} for p in protocols},
-        final_rfs={k: np.asarray(v[-1]).tolist() for k, v in rfs.items()},
-        machine=dict(python=platform.python_version(), jax=jax.__version__,
-                     cpus=os.cpu_count(), backend=jax.default_backend()),
-        tables=rows_all,
-    )
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    return dict(summary, markdown=mds)
+    final = summary(complete=True)
+    mds = write_outputs(args.out, protocols, results, final)
+    return dict(final, markdown=mds)
 
 
 def print_summary(summary: dict) -> None:
@@ -191,14 +268,36 @@ def print_summary(summary: dict) -> None:
         print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
               f"{t['sim_s']:7.1f} sim-s  {t['realtime']:5.2f}x real time")
     print(f"total {summary['total_wall_s']:.0f} s")
+    for name, reason in summary["diverged"].items():
+        print(f"DIVERGED: {name}: {reason} (limit {summary['diverge_at_deg']:g} deg)")
 
 
 def main(argv=None) -> int:
-    """Console entry point (``jlwpr-paper``)."""
+    """Console entry point (``jlwpr-paper``): 0 on success, 1 if a controller diverged, 2 on
+    bad input (before any work), 130 if interrupted (the finished controllers are kept)."""
+    from sweeps.settings import InputError
+
     args = parse_args(argv)
-    summary = run(args)
+    try:
+        summary = run(args)
+    except InputError as err:
+        print(f"python -m sweeps.paper: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted; the controllers finished so far are in {os.path.abspath(args.out)}/ "
+              "(summary.json: complete false)", file=sys.stderr)
+        return 130
     print_summary(summary)
     print(f"results in {os.path.abspath(args.out)}/")
+    return exit_status(summary)
+
+
+def exit_status(summary: dict) -> int:
+    """1 (with a message on stderr) if a controller diverged, else 0."""
+    if summary["diverged"]:
+        print(f"python -m sweeps.paper: {len(summary['diverged'])} controller(s) diverged: "
+              f"{', '.join(summary['diverged'])}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -57,6 +57,26 @@ SMOKE2 = Protocol("table2", 10.8, 2.16)
 PROTOCOLS = {"full": (TABLE1, TABLE2), "quick": (QUICK1, QUICK2), "smoke": (SMOKE1, SMOKE2)}
 
 
+DIVERGE_DEG = 30.0
+"""RMS joint error (deg) of a cycle above which a closed loop counts as diverged [ours]: the
+threshold of `sweeps.grid`'s rows and of `sweeps.paper`'s controllers."""
+
+
+def divergence(curves: dict, limit: float, units: str = "deg") -> str:
+    """Why error curves (stage -> (cycles, joints)) count as diverged; "" if every error is
+    finite and at most ``limit``. The first stage (in order) with a problem is named."""
+    for s, c in curves.items():
+        c = np.asarray(c, dtype=np.float64).reshape(np.shape(c)[0], -1)
+        bad = ~np.isfinite(c).all(1)
+        if bad.any():
+            return f"non-finite error in {s} cycle {int(np.argmax(bad))}"
+        over = c.max(1) > limit
+        if over.any():
+            k = int(np.argmax(over))
+            return f"error {float(np.max(c[k])):.3g} {units} > {limit:g} in {s} cycle {k}"
+    return ""
+
+
 def rms_deg(q, q_ref) -> np.ndarray:
     """RMS joint error (deg) over the rows, per joint, (n,)."""
     e = np.rad2deg(np.asarray(q) - np.asarray(q_ref))

@@ -1,17 +1,24 @@
 """Outputs of the experiment: the paper's tables (Markdown, CSV, JSON) and figures (PNG).
 
 Table cells are "ours (paper)" in degrees of RMS joint error over one cycle; rows without a paper
-counterpart (LWPR without prior, residual mode, CT on the fast trajectory) show ours only.
+counterpart (LWPR without prior, residual mode, CT on the fast trajectory) show ours only. A
+controller whose error in the table is non-finite or above `sweeps.protocol.DIVERGE_DEG` is
+flagged: ``status`` ``diverged`` and a ``reason`` in its rows, "DIVERGED" in the Markdown and the
+CSV. Files are written atomically (a temporary file, then `os.replace`); JSON is strict (a
+non-finite number is written as null).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 from typing import Any
 
 import numpy as np
+
+from sweeps.protocol import DIVERGE_DEG, divergence
 
 PAPER = {
     "table1": {
@@ -61,6 +68,11 @@ def table_rows(table: str, results: dict, protocol) -> list[dict[str, Any]]:
     paper_names = list(paper)
     main = PAPER_LEARNER[table]
     learners = [main] + [k for k in results if k != main and k != "ct"]
+    reasons = {k: divergence(v, DIVERGE_DEG) for k, v in results.items()}
+
+    def flag(name):
+        return dict(status="diverged" if reasons[name] else "ok", reason=reasons[name])
+
     rows = []
     for name in learners:
         if name not in results:
@@ -69,13 +81,14 @@ def table_rows(table: str, results: dict, protocol) -> list[dict[str, Any]]:
             rms = np.asarray(results[name][traj])[c]
             pv = paper[paper_names[i]] if name == main else None
             rows.append(dict(controller=name, row=label, rms=rms.tolist(), avg=float(rms.mean()),
-                             cycle=c, trajectory=traj, paper=pv))
+                             cycle=c, trajectory=traj, paper=pv, **flag(name)))
     if "ct" in results:
         for traj in ("slow", "fast"):
             rms = np.asarray(results["ct"][traj])[0]
             rows.append(dict(controller="ct", row=f"CT Controller ({traj})", rms=rms.tolist(),
                              avg=float(rms.mean()), cycle=0, trajectory=traj,
-                             paper=paper["CT Controller"] if traj == "slow" else None))
+                             paper=paper["CT Controller"] if traj == "slow" else None,
+                             **flag("ct")))
     return rows
 
 
@@ -92,27 +105,61 @@ def markdown(table: str, rows: list[dict], title: str) -> str:
         else:
             cells = [f"{v:.2f}" for v in vals]
         label = LABELS.get(r["controller"], r["controller"])
+        if r.get("status", "ok") != "ok":
+            label += " **DIVERGED**"
         out.append(f"| {label} | {r['row']} | " + " | ".join(cells) + " |")
+    flagged = {r["controller"]: r["reason"] for r in rows if r.get("status", "ok") != "ok"}
+    if flagged:
+        out.append("")
+        out += [f"**DIVERGED** {LABELS.get(k, k)}: {v} (limit {DIVERGE_DEG:g} deg)"
+                for k, v in flagged.items()]
     return "\n".join(out) + "\n"
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``path`` atomically: a temporary file in the same folder, then `os.replace`."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_json(path: str, obj) -> None:
+    """Strict JSON (non-finite numbers as null), written atomically (`write_text`)."""
+    write_text(path, json.dumps(_finite(obj), indent=1, allow_nan=False))
 
 
 def write_table(out_dir: str, table: str, rows: list[dict], title: str) -> str:
     """Write ``table.md``, ``table.csv`` and ``table.json``; return the Markdown."""
     os.makedirs(out_dir, exist_ok=True)
     md = markdown(table, rows, title)
-    with open(os.path.join(out_dir, f"{table}.md"), "w") as f:
-        f.write(md)
-    with open(os.path.join(out_dir, f"{table}.json"), "w") as f:
-        json.dump(rows, f, indent=1)
+    write_text(os.path.join(out_dir, f"{table}.md"), md)
+    write_json(os.path.join(out_dir, f"{table}.json"), rows)
     n = len(rows[0]["rms"]) if rows else 6
-    with open(os.path.join(out_dir, f"{table}.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["controller", "stage", *[f"j{j + 1}" for j in range(n)], "avg",
-                    *[f"paper_j{j + 1}" for j in range(n)], "paper_avg"])
-        for r in rows:
-            p = r["paper"] if r["paper"] is not None else [""] * (n + 1)
-            w.writerow([r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
-                        f"{r['avg']:.4f}", *p])
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["controller", "stage", *[f"j{j + 1}" for j in range(n)], "avg",
+                *[f"paper_j{j + 1}" for j in range(n)], "paper_avg", "status", "reason"])
+    for r in rows:
+        p = r["paper"] if r["paper"] is not None else [""] * (n + 1)
+        w.writerow([r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
+                    f"{r['avg']:.4f}", *p, r.get("status", "ok").upper(), r.get("reason", "")])
+    write_text(os.path.join(out_dir, f"{table}.csv"), buf.getvalue())
     return md
 
 

@@ -25,11 +25,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
 from typing import Any
 
 import numpy as np
 
 import jlwpr
+
+
+class InputError(ValueError):
+    """Bad user input (a setting, a command-line value, an output folder), reported in plain
+    words before any work; the command lines print it and exit with status 2."""
+
 
 LEARNER_DTYPES = ("float64", "float32")
 """Float dtypes of the learner (`Settings.dtype`); the dynamics, plant and controller stay float64."""
@@ -72,30 +80,132 @@ class Settings:
     dtype: str = "float64"
 
     def __post_init__(self):
+        """Types and ranges of every field, without JAX (`check` adds the LWPR ranges).
+
+        Raises:
+          InputError: naming the field, what it must be and what it got.
+        """
+        for name in ("omega", "zeta", "kappa", "model_scale"):
+            _positive(name, getattr(self, name))
+        for name, lo in (("capacity", 2), ("active_size", 2), ("max_reg", 1)):
+            _integer(name, getattr(self, name), lo)
+        if self.active_size > self.capacity:
+            raise InputError(f"active_size ({self.active_size}) must be <= capacity "
+                             f"({self.capacity})")
+        if self.max_reg > 18:
+            raise InputError(f"max_reg must be <= 18 (the input dimension), got {self.max_reg}")
         if self.dtype not in LEARNER_DTYPES:
-            raise ValueError(f"dtype must be one of {LEARNER_DTYPES}, got {self.dtype!r}")
+            raise InputError(f"dtype must be one of {LEARNER_DTYPES}, got {self.dtype!r}")
+        if not isinstance(self.lwpr, dict):
+            raise InputError(f"lwpr must be an object of LWPR hyperparameters, got "
+                             f"{_shown(self.lwpr)}")
+        unknown = sorted(set(self.lwpr) - set(LWPR_NAMES))
+        if unknown:
+            raise InputError(f"unknown LWPR hyperparameter(s) {unknown} in lwpr; known: "
+                             f"{sorted(LWPR_NAMES)}")
+        for k, v in self.lwpr.items():
+            if not _numeric(v):
+                raise InputError(f"lwpr.{k} must be a number (or a list of numbers), got "
+                                 f"{_shown(v)}")
+        if "init_D" in self.lwpr:
+            try:
+                expand_init_D(self.lwpr["init_D"])
+            except ValueError as err:
+                raise InputError(str(err)) from None
+
+    def check(self, source: str | None = None) -> Settings:
+        """Also the LWPR hyperparameters' ranges (`jlwpr.make_params`); returns ``self``.
+        ``source`` (the settings file) is named in the error.
+
+        Creates JAX arrays: call it after `dynamics.runtime.configure` (and
+        ``jax.distributed.initialize``), before anything compiles.
+
+        Raises:
+          InputError: on an invalid hyperparameter.
+        """
+        try:
+            lwpr_params(self, np.ones(18), np.ones(6))
+        except ValueError as err:
+            raise InputError(f"{source + ': ' if source else ''}lwpr: {err}") from None
+        return self
 
     @classmethod
     def from_dict(cls, d: dict) -> Settings:
-        """Defaults updated by ``d`` (``lwpr`` is merged key by key)."""
+        """Defaults updated by ``d`` (``lwpr`` is merged key by key).
+
+        Raises:
+          InputError: on an unknown key or a wrong type or value (`__post_init__`).
+        """
+        if not isinstance(d, dict):
+            raise InputError(f"settings must be a JSON object, got {_shown(d)}")
         d = dict(d)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(known))
         if unknown:
-            raise ValueError(f"unknown settings: {sorted(unknown)}")
-        lw = {**LWPR_DEFAULTS, **d.pop("lwpr", {})}
-        return cls(lwpr=lw, **d)
+            raise InputError(f"unknown setting(s) {unknown}; known: {known}")
+        lw = d.pop("lwpr", {})
+        if not isinstance(lw, dict):
+            raise InputError(f"lwpr must be an object of LWPR hyperparameters, got {_shown(lw)}")
+        return cls(lwpr={**LWPR_DEFAULTS, **lw}, **d)
 
     @classmethod
     def from_json(cls, path: str | None) -> Settings:
-        """Read a JSON file of overrides (None: the defaults)."""
+        """Read a JSON file of overrides (None: the defaults).
+
+        Raises:
+          InputError: naming the file, if it cannot be read or parsed or holds a bad setting.
+        """
         if path is None:
             return cls()
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except OSError as err:
+            raise InputError(f"cannot read the settings file {path}: {err.strerror}") from None
+        except json.JSONDecodeError as err:
+            raise InputError(f"{path} is not valid JSON: {err}") from None
+        try:
+            return cls.from_dict(d)
+        except InputError as err:
+            raise InputError(f"{path}: {err}") from None
 
     def to_dict(self) -> dict:
         """JSON-serialisable fields."""
         return dataclasses.asdict(self)
+
+
+LWPR_NAMES = ("init_D", "init_alpha", "penalty", "w_gen", "w_prune", "meta_rate", "init_lambda",
+              "final_lambda", "tau_lambda", "init_S2", "add_threshold")
+"""The hyperparameters a settings file may set in ``lwpr`` (`jlwpr.make_params`, less norms)."""
+
+
+def _shown(v) -> str:
+    return f"{v!r} (a {type(v).__name__})"
+
+
+def _real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _numeric(v) -> bool:
+    """A real number, or a (nested) list of them."""
+    if isinstance(v, list | tuple | np.ndarray):
+        return len(v) > 0 and all(_numeric(x) for x in v)
+    return _real(v)
+
+
+def _positive(name: str, v) -> None:
+    if not _real(v):
+        raise InputError(f"{name} must be a number, got {_shown(v)}")
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{name} must be finite and > 0, got {v}")
+
+
+def _integer(name: str, v, lo: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise InputError(f"{name} must be a whole number, got {_shown(v)}")
+    if v < lo:
+        raise InputError(f"{name} must be >= {lo}, got {v}")
 
 
 def normalisation(traj, tau_peak) -> tuple[np.ndarray, np.ndarray]:

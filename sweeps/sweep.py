@@ -34,7 +34,9 @@ appended to ``sweep.jsonl`` after every chunk; a rerun skips the configurations 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import itertools
 import json
@@ -54,8 +56,8 @@ from dynamics.priors import PRIOR_KINDS, make_prior
 from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
 from sweeps.control import learner_input
 from sweeps.experiment import STAGES, Experiment
-from sweeps.protocol import PROTOCOLS, run_cycles
-from sweeps.settings import Settings, init_lwpr, lwpr_params
+from sweeps.protocol import DIVERGE_DEG, PROTOCOLS, divergence, run_cycles
+from sweeps.settings import InputError, Settings, init_lwpr, lwpr_params
 
 TASKS = ("loop", "stream")
 TRACED = ("w_gen", "init_D", "init_alpha", "penalty", "kappa")
@@ -222,7 +224,7 @@ class Task:
         """The divergence threshold (default: 30 deg for loop, 10 for stream nMSE)."""
         if self.diverge_at is not None:
             return float(self.diverge_at)
-        return 30.0 if self.kind == "loop" else 10.0
+        return DIVERGE_DEG if self.kind == "loop" else 10.0
 
     def cycles(self, stage: str) -> int:
         return dict(self.n_cycles)[stage]
@@ -434,7 +436,6 @@ def make_row(cfg: dict[str, Any], m: Metrics, task: Task) -> dict[str, Any]:
     row: dict[str, Any] = dict(key=config_key(cfg), **cfg)
     if isinstance(row.get("init_D"), tuple):
         row["init_D"] = list(row["init_D"])
-    status, reason = "ok", ""
     trained = []
     for s in task.stages:
         c = np.asarray(m.curves[s], dtype=np.float64)
@@ -444,16 +445,8 @@ def make_row(cfg: dict[str, Any], m: Metrics, task: Task) -> dict[str, Any]:
             row[f"{s}_{label}_avg"] = float(np.mean(c[k]))
         row[f"{s}_curve"] = [float(v) for v in c.mean(1)]
         trained.append(row[f"{s}_trained_avg"])
-        if status == "ok":
-            bad = ~np.isfinite(c).all(1)
-            over = np.nanmax(np.where(np.isfinite(c), c, -np.inf), axis=1) > task.limit
-            if bad.any():
-                status, reason = "diverged", f"non-finite error in {s} cycle {int(np.argmax(bad))}"
-            elif over.any():
-                k = int(np.argmax(over))
-                status = "diverged"
-                reason = (f"error {float(np.max(c[k])):.3g} {UNITS[task.kind]} > {task.limit:g} "
-                          f"in {s} cycle {k}")
+    reason = divergence({s: m.curves[s] for s in task.stages}, task.limit, UNITS[task.kind])
+    status = "diverged" if reason else "ok"
     rfs = np.asarray(m.rfs)
     for j, v in enumerate(rfs):
         row[f"rfs_j{j + 1}"] = int(v)
@@ -468,16 +461,32 @@ def make_row(cfg: dict[str, Any], m: Metrics, task: Task) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- results files
 
 
+def _digest(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def meta_of(exp: Experiment, task: Task) -> dict[str, Any]:
-    """What must match for a results file to be resumed: the task and the base settings."""
-    s = exp.settings.to_dict()
-    digest = hashlib.sha1(json.dumps(s, sort_keys=True).encode()).hexdigest()[:12]
-    meta = dict(task=task.to_dict(), settings=s, settings_digest=digest, units=UNITS[task.kind])
+    """What must match for a results file to be resumed: the task and the base settings.
+
+    ``digest`` (of both) is stored in every row of ``sweep.jsonl`` as well.
+    """
+    s, t = exp.settings.to_dict(), task.to_dict()
+    meta = dict(task=t, settings=s, settings_digest=_digest(s),
+                digest=_digest(dict(task=t, settings=s)), units=UNITS[task.kind])
     return json.loads(json.dumps(meta))  # as read back from the file
 
 
-def read_rows(path: str) -> list[dict[str, Any]]:
-    """Rows of a ``sweep.jsonl`` (a torn last line from an interruption is ignored)."""
+def _refuse(where: str, what: str) -> InputError:
+    return InputError(f"{where}: {what}; pass fresh=True (--fresh) or another output folder")
+
+
+def read_rows(path: str, digest: str | None = None) -> list[dict[str, Any]]:
+    """Rows of a ``sweep.jsonl`` (a torn last line from an interruption is ignored).
+
+    Raises:
+      InputError: naming the file and line, on a line that is not a row (except a torn last
+        one), or, if ``digest`` is given, a row of another digest (other settings or task).
+    """
     if not os.path.exists(path):
         return []
     rows = []
@@ -486,12 +495,99 @@ def read_rows(path: str) -> list[dict[str, Any]]:
     for i, line in enumerate(lines):
         if not line.strip():
             continue
+        where = f"{path}, line {i + 1}"
         try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i != len(lines) - 1:
-                raise
+            r = json.loads(line)
+        except json.JSONDecodeError as err:
+            if i == len(lines) - 1:
+                continue  # torn by an interruption mid-write
+            raise _refuse(where, f"not a results row (invalid JSON: {err.msg})") from None
+        if not isinstance(r, dict) or not isinstance(r.get("key"), str):
+            raise _refuse(where, "not a results row (a JSON object with a 'key')")
+        if digest is not None and r.get("digest") != digest:
+            what = ("a row without a settings digest, computed under settings that cannot be "
+                    "known" if "digest" not in r else
+                    f"a row computed under other settings or another task (digest "
+                    f"{r['digest']}; this sweep's is {digest})")
+            raise _refuse(where, what)
+        rows.append(r)
     return rows
+
+
+LOCK_NAME = "sweep.lock"
+
+
+@contextlib.contextmanager
+def sweep_lock(out: str):
+    """Hold an exclusive lock on ``out/sweep.lock`` (`fcntl.flock`, released on exit or death).
+
+    Raises:
+      InputError: if another sweep holds it.
+    """
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, LOCK_NAME)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            raise InputError(f"another sweep is writing {out} (process {holder} holds {path}); "
+                             "wait for it to finish or use another output folder") from None
+        f.truncate(0)
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        try:
+            yield path
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _write_atomic(path: str, text: str) -> None:
+    """A temporary file in the same folder, then `os.replace` (never a half-written file)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def open_results(out: str, meta: dict[str, Any], fresh: bool = False) -> dict[str, dict]:
+    """Prepare the folder ``out`` for a sweep of ``meta`` (`meta_of`); its finished rows by key.
+
+    Removes the old results if ``fresh``; writes ``sweep_meta.json``; drops a torn last line of
+    ``sweep.jsonl``. Every write is atomic. Call it holding `sweep_lock`, in the writing process.
+
+    Raises:
+      InputError: if ``out`` holds the results of another task or base settings (the meta file
+        or any row's digest), or a line that is not a row (`read_rows`).
+    """
+    meta_path, rows_path = os.path.join(out, "sweep_meta.json"), os.path.join(out, "sweep.jsonl")
+    if fresh:
+        for p in (meta_path, rows_path):
+            if os.path.exists(p):
+                os.remove(p)
+    if os.path.exists(meta_path):
+        try:
+            with open(meta_path) as f:
+                old = json.load(f)
+        except json.JSONDecodeError as err:
+            raise _refuse(meta_path, f"not valid JSON ({err.msg})") from None
+        diff = [k for k in ("task", "settings") if old.get(k) != meta[k]]
+        if diff:
+            raise _refuse(out, f"it holds a sweep with a different {' and '.join(diff)}")
+    rows = read_rows(rows_path, meta["digest"])
+    if not os.path.exists(meta_path):
+        _write_atomic(meta_path, json.dumps(meta, indent=1))
+    if rows:  # drop a torn last line, if any
+        with open(rows_path) as f:
+            n_lines = sum(1 for line in f if line.strip())
+        if n_lines != len(rows):
+            _write_atomic(rows_path, "".join(json.dumps(r) + "\n" for r in rows))
+    return {r["key"]: r for r in rows}
 
 
 class SweepResult(NamedTuple):
@@ -504,19 +600,40 @@ class SweepResult(NamedTuple):
     meta: dict[str, Any]
 
 
+def _agree(missing: np.ndarray, error: InputError | None) -> np.ndarray:
+    """Process 0's mask of configurations to compute, sent to every process (only process 0
+    reads the results file); a refusal there stops every process."""
+    if jax.process_count() == 1:
+        if error is not None:
+            raise error
+        return missing
+    from jax.experimental import multihost_utils
+
+    msg = np.concatenate([[error is not None], missing]).astype(np.int32)
+    got = np.asarray(multihost_utils.broadcast_one_to_all(msg))
+    if error is not None:
+        raise error
+    if got[0]:
+        raise InputError("process 0 refused the results folder (see its message)")
+    return got[1:].astype(bool)
+
+
 def run_sweep(exp: Experiment, task: Task, cfgs: Sequence[dict[str, Any]], out: str, *,
               chunk: int = 8, mesh: Mesh | None = None, fresh: bool = False,
-              include_default: bool = True, progress: bool = True,
+              include_default: bool = True, progress: bool = True, lock: bool = True,
               on_chunk: Callable[[list[dict]], None] | None = None) -> SweepResult:
     """Run a sweep into the folder ``out``, resuming from its ``sweep.jsonl``.
 
     Axes a configuration does not set come from the base settings (`default_config`), which
     is added as a configuration itself (``include_default``; its row has ``default: true``).
-    Only process 0 writes files.
+    Only process 0 reads and writes files, holding `sweep_lock` (unless ``lock`` is False: the
+    caller holds it); it tells the others what to compute. Every row carries the ``digest`` of
+    the task and the base settings (`meta_of`). Other processes' rows are those they computed.
 
     Raises:
-      ValueError: on an invalid configuration, or if ``out`` holds the results of another
-        task or base settings (pass ``fresh=True`` or another folder).
+      ValueError: on an invalid configuration; `InputError` if ``out`` holds the results of
+        another task or base settings (pass ``fresh=True`` or another folder), a line that is
+        not a row, or another sweep holds its lock.
     """
     base = default_config(exp.settings, cfgs[0].get("prior", "full") if cfgs else "full")
     todo = [complete(c, base) for c in cfgs]
@@ -527,58 +644,46 @@ def run_sweep(exp: Experiment, task: Task, cfgs: Sequence[dict[str, Any]], out: 
     keys = [config_key(c) for c in todo]
     pack(exp, todo)  # validate everything before any work
     writer = jax.process_index() == 0
-    os.makedirs(out, exist_ok=True)
     meta = meta_of(exp, task)
-    meta_path, rows_path = os.path.join(out, "sweep_meta.json"), os.path.join(out, "sweep.jsonl")
-    if fresh and writer:
-        for p in (meta_path, rows_path):
-            if os.path.exists(p):
-                os.remove(p)
-    if os.path.exists(meta_path):
-        with open(meta_path) as f:
-            old = json.load(f)
-        diff = [k for k in ("task", "settings") if old.get(k) != meta[k]]
-        if diff:
-            raise ValueError(f"{out} holds a sweep with a different {' and '.join(diff)}; "
-                             "pass fresh=True (--fresh) or another output folder")
-    elif writer:
-        with open(meta_path, "w") as f:
-            json.dump(meta, f, indent=1)
-    old_rows = read_rows(rows_path)
-    if writer and old_rows and os.path.exists(rows_path):  # drop a torn last line, if any
-        with open(rows_path) as f:
-            n_lines = sum(1 for line in f if line.strip())
-        if n_lines != len(old_rows):
-            with open(rows_path, "w") as f:
-                f.writelines(json.dumps(r) + "\n" for r in old_rows)
-    done = {r["key"]: r for r in old_rows}
-    missing = [c for c, k in zip(todo, keys, strict=True) if k not in done]
-
-    def append(new_rows):
+    rows_path = os.path.join(out, "sweep.jsonl")
+    with contextlib.ExitStack() as stack:
+        done, error = {}, None
         if writer:
-            with open(rows_path, "a") as f:
-                for r in new_rows:
-                    f.write(json.dumps(r) + "\n")
-        if on_chunk is not None:
-            on_chunk(new_rows)
+            try:
+                if lock:
+                    stack.enter_context(sweep_lock(out))
+                done = open_results(out, meta, fresh)
+            except InputError as err:
+                error = err
+        mask = _agree(np.array([k not in done for k in keys]), error)
+        missing = [c for c, m in zip(todo, mask, strict=True) if m]
 
-    bar = None
-    if progress and writer and missing:
-        from tqdm.auto import tqdm
+        def append(new_rows):
+            for r in new_rows:
+                r["digest"] = meta["digest"]
+            if writer:
+                with open(rows_path, "a") as f:
+                    f.write("".join(json.dumps(r) + "\n" for r in new_rows))
+            if on_chunk is not None:
+                on_chunk(new_rows)
 
-        bar = tqdm(total=len(missing), unit="config", desc=f"sweep ({task.kind})")
-    t0 = time.perf_counter()
-    try:
-        new, compile_s = evaluate(exp, task, missing, chunk=chunk, mesh=mesh, on_chunk=append,
-                                  progress=bar) if missing else ([], {})
-    finally:
-        if bar is not None:
-            bar.close()
-    run_s = time.perf_counter() - t0
+        bar = None
+        if progress and writer and missing:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(missing), unit="config", desc=f"sweep ({task.kind})")
+        t0 = time.perf_counter()
+        try:
+            new, compile_s = evaluate(exp, task, missing, chunk=chunk, mesh=mesh,
+                                      on_chunk=append, progress=bar) if missing else ([], {})
+        finally:
+            if bar is not None:
+                bar.close()
+        run_s = time.perf_counter() - t0
     for r in new:
         done[r["key"]] = r
     base_key = config_key(base)
-    rows = [dict(done[k], default=k == base_key) for k in keys]
+    rows = [dict(done[k], default=k == base_key) for k in keys if k in done]
     return SweepResult(rows, len(missing), compile_s, run_s, meta)
 
 

@@ -29,7 +29,7 @@ def _scalar_columns(rows: Sequence[dict]) -> list[str]:
     cols: list[str] = []
     for r in rows:
         for k, v in r.items():
-            if k not in cols and not isinstance(v, list | dict) and k != "key":
+            if k not in cols and not isinstance(v, list | dict) and k not in ("key", "digest"):
                 cols.append(k)
     return ["init_D"] + [c for c in cols if c != "init_D"]
 
