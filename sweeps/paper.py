@@ -8,6 +8,11 @@ on the slow then the fast asterisk, learning online at 400 Hz, and writes to ``-
 Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
 after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
 to Table 2's slow stage and its fast stage (the same numbers as two separate runs, less work).
+
+Every input is validated and ``--out`` created before any work (bad input: exit status 2); the
+tables and ``summary.json`` are rewritten after every controller; a controller whose RMS error
+is non-finite or above `sweeps.protocol.DIVERGE_DEG` (30 deg) is flagged there and the exit
+status is 1.
 """
 
 from __future__ import annotations

@@ -29,7 +29,8 @@ Execution: configurations are grouped by prior kind; each group runs in chunks o
 (the last one padded), every chunk one call of the same compiled ``jit(vmap(run_one))`` whose
 configuration axis is split over all `jax.devices()` by a 1-D mesh (`NamedSharding`), so one
 command uses every device of a machine (and of all processes after `jax.distributed`). Rows are
-appended to ``sweep.jsonl`` after every chunk; a rerun skips the configurations already there.
+appended to ``sweep.jsonl`` after every chunk, each with the digest of the task and the base
+settings; a rerun skips the configurations already there and refuses rows of another digest.
 """
 
 from __future__ import annotations
