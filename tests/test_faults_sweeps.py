@@ -390,6 +390,19 @@ def _rows(out):
     return {r["key"]: r for r in sw.read_rows(os.path.join(out, "sweep.jsonl"))}
 
 
+def _same_rows(a, b):
+    """The same configurations, statuses and counts; errors equal to round-off (the programs of
+    one and of two processes are compiled apart)."""
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].keys() == b[k].keys(), k
+        for f, v in a[k].items():
+            if isinstance(v, float) or (isinstance(v, list) and v and isinstance(v[0], float)):
+                np.testing.assert_allclose(b[k][f], v, rtol=1e-12, err_msg=f"{k} {f}")
+            else:
+                assert b[k][f] == v, (k, f)
+
+
 @pytest.mark.integration
 def test_two_processes_give_the_rows_of_one_written_once_and_resume(tmp_path):
     config = _write(tmp_path, SMALL)
@@ -403,7 +416,8 @@ def test_two_processes_give_the_rows_of_one_written_once_and_resume(tmp_path):
     assert f"{N_CONFIGS} configurations ({N_CONFIGS} computed now" in p0
     assert "process 0 writes the results" in p1
     lines = open(os.path.join(two, "sweep.jsonl")).read().splitlines()
-    assert len(lines) == N_CONFIGS and _rows(two) == ref  # written once, the same rows
+    assert len(lines) == N_CONFIGS  # written once
+    _same_rows(ref, _rows(two))
     summary = json.load(open(os.path.join(two, "sweep.json")))
     assert summary["processes"] == 2 and len(summary["devices"]) == 2
 
@@ -424,4 +438,5 @@ def test_two_processes_give_the_rows_of_one_written_once_and_resume(tmp_path):
     p0, _ = _finish(_pair(killed, config))
     assert (f"{N_CONFIGS} configurations ({N_CONFIGS - k} computed now, {k} from the results "
             "file)") in p0
-    assert len(open(rows_path).read().splitlines()) == N_CONFIGS and _rows(killed) == ref
+    assert len(open(rows_path).read().splitlines()) == N_CONFIGS
+    _same_rows(ref, _rows(killed))
