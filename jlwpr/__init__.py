@@ -5,6 +5,7 @@ Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005)
 capacity, static active sets and vmappable hyperparameters. See ``docs/lwpr_notes.md``.
 """
 
+from jlwpr._src.grow import at_limits, resize
 from jlwpr._src.io import FORMAT_VERSION, load, save
 from jlwpr._src.metric import (
     LWPRRateState,
@@ -29,6 +30,7 @@ __all__ = [
     "PriorLearner",
     "RFState",
     "add_rf",
+    "at_limits",
     "create_from_prior",
     "dist_derivatives",
     "fit",
@@ -44,6 +46,7 @@ __all__ = [
     "predict_jacobian",
     "prior_learner",
     "reference_metric_optimizer",
+    "resize",
     "save",
     "scale_by_lwpr_rate",
     "scale_by_transient",

@@ -251,14 +251,15 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
 def init_lwpr(
     settings: Settings, norm_in=None, norm_out=None, n: int = 6, *, params=None
 ) -> jlwpr.LWPRState:
-    """An empty LWPR model for (q, qd, qdd) -> tau with the settings' sizes.
+    """An empty LWPR model for (q, qd, qdd) -> tau, allocated at the settings' sizes (the
+    closed loop runs inside ``jit``, where a model cannot grow: `jlwpr.at_limits`).
 
     The hyperparameters are the settings' (`lwpr_params`), or ``params`` (e.g. traced under
     ``jax.vmap`` in a sweep; then ``norm_in``/``norm_out`` are not needed).
     """
     if params is None:
         params = lwpr_params(settings, norm_in, norm_out, n)
-    return jlwpr.init(
+    return jlwpr.at_limits(jlwpr.init(
         3 * n,
         n,
         capacity=settings.capacity,
@@ -267,4 +268,4 @@ def init_lwpr(
         diag_only=True,
         linear_cache=True,  # the closed loop predicts over all RFs at every step (cutoff 0)
         params=params,
-    )
+    ))

@@ -89,11 +89,19 @@ def test_determinism(stream):
     assert _leaves_equal(a, b) and np.array_equal(ya, yb)
 
 
+def _same_sizes(a, b):
+    """``a`` and ``b`` resized to the larger of each of their sizes (leaves comparable)."""
+    sizes = {k: max(getattr(a.config, k), getattr(b.config, k))
+             for k in ("capacity", "max_reg", "active_size")}
+    return jlwpr.resize(a, **sizes), jlwpr.resize(b, **sizes)
+
+
 def test_update_equals_fit(stream):
     X, Y = stream
     s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
     a, _ = jlwpr.fit(s, X[:300], Y[:300])
-    b = s
+    b = jlwpr.at_limits(s)  # `update` does not grow: it runs at the limits that `fit` grows to
+    a, b = _same_sizes(a, b)
     for x, y in zip(X[:300], Y[:300], strict=True):
         b, _ = jlwpr.update(b, x, y[None])
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
@@ -201,11 +209,12 @@ def test_vmap_over_hyperparameters_equals_separate_runs(stream):
     def run(p):
         return jlwpr.fit(jlwpr.init(2, 1, capacity=96, params=p), X, Y)
 
-    S, _ = jax.jit(jax.vmap(run))(P)
+    S, _ = jax.jit(jax.vmap(run))(P)  # traced: runs at the limits
     for i, p in enumerate(ps):
-        s, _ = run(p)
+        s, _ = run(p)  # eager: grows
         np.testing.assert_array_equal(jlwpr.num_rfs(s), jlwpr.num_rfs(S)[i])
         si = jax.tree_util.tree_map(lambda a, i=i: a[i], S)
+        si, s = _same_sizes(si, s)
         for la, lb in zip(jax.tree_util.tree_leaves(si), jax.tree_util.tree_leaves(s), strict=True):
             np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-9, atol=1e-12)
 
@@ -214,10 +223,11 @@ def test_numeric_hyperparameters_do_not_retrace(stream):
     X, Y = stream
     a = jlwpr.init(2, 1, capacity=32, w_gen=0.1)
     b = jlwpr.init(2, 1, capacity=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
+    chunk = jlwpr._src.update._fit_chunk
     jlwpr.fit(a, X[:100], Y[:100])
-    n = jlwpr.fit._cache_size()
+    n = chunk._cache_size()
     jlwpr.fit(b, X[:100], Y[:100])
-    assert jlwpr.fit._cache_size() == n
+    assert chunk._cache_size() == n
 
 
 def test_outputs_are_independent(stream):

@@ -189,7 +189,9 @@ def _learning_curve(prior, mode, X, Y, epochs, norm):
     for epoch in range(epochs + 1):
         if epoch:
             state, _ = learner.fit(state, Xtr, Ytr)
-        errors.append(np.mean((np.asarray(evaluate(state, Xte)) - Yte) ** 2, 0) / Yte.var(0))
+        # the jitted evaluation cannot grow the model: it runs at the limits
+        test = evaluate(jlwpr.at_limits(state), Xte)
+        errors.append(np.mean((np.asarray(test) - Yte) ** 2, 0) / Yte.var(0))
     return np.array(errors)
 
 

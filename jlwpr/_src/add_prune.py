@@ -210,12 +210,7 @@ def rejected(do: jax.Array, written: jax.Array, refused: jax.Array) -> jax.Array
 
 
 def count_rejected(state: Any, do: jax.Array, written: jax.Array, refused: jax.Array) -> Any:
-    """``state`` (an `LWPRState`) with `rejected` added to its ``n_rejected`` counter.
-
-    Transitional: a state type without the counter is returned unchanged.
-    """
-    if "n_rejected" not in type(state)._fields:
-        return state
+    """``state`` (an `LWPRState`) with `rejected` added to its ``n_rejected`` counter."""
     return state._replace(n_rejected=state.n_rejected + rejected(do, written, refused))
 
 

@@ -138,6 +138,9 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
             "(jax_enable_x64=False), so its arrays would be silently cast to float32: enable x64 "
             "first (jax.config.update('jax_enable_x64', True), or dynamics.runtime.configure())"
         )
+    if "reg_limit" not in c:  # written before sizes could grow: its sizes were fixed
+        c.update(capacity_limit=c["capacity"], reg_limit=c["max_reg"],
+                 active_limit=c["active_size"])
     cfg = make_config(metric_optimizer=metric_optimizer, **c)
     # the counters' shapes from `init`, the store's from the saved config
     template = init(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only,

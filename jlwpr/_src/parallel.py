@@ -26,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import grow
 from .params import check_input_array
 from .state import LWPRState
-from .update import _check_xy, fit
+from .update import _check_xy, _fit_chunk, fit
 
 _WHOLE = ("store", "params", "n_data", "n_skipped", "config")  #: not per-output counters
 
@@ -102,8 +103,8 @@ def _sharded_fit(devices: tuple[jax.Device, ...]):
     split = NamedSharding(mesh, PartitionSpec("outputs"))
     whole = NamedSharding(mesh, PartitionSpec())
     return jax.jit(
-        jax.vmap(fit, in_axes=(0, None, 0)),
-        in_shardings=(split, whole, split),
+        jax.vmap(_fit_chunk, in_axes=(0, None, 0, None)),
+        in_shardings=(split, whole, split, whole),
         out_shardings=(split, split),
     )
 
@@ -119,13 +120,14 @@ def fit_parallel(
     Y: jax.Array,
     *,
     devices: Sequence[jax.Device] | None = None,
+    chunk: int = grow.DEFAULT_CHUNK,
 ) -> tuple[LWPRState, jax.Array]:
     """`fit` with the outputs split over ``devices`` (default: all of `jax.devices()`).
 
     The outputs are split into G = `groups_for`(n_out, len(devices)) groups, one per device;
-    with one device this is `fit`. Compiled once per device set and model shape. As in `fit`, a
-    sample with any non-finite entry in x or y is skipped by every output and counted once in
-    ``n_skipped``.
+    with one device this is `fit`. Compiled once per device set and model shape; the groups
+    grow together between chunks, as in `fit`. As in `fit`, a sample with any non-finite entry
+    in x or y is skipped by every output and counted once in ``n_skipped``.
 
     Args:
       state: an unbatched model.
@@ -152,10 +154,18 @@ def fit_parallel(
     devices = tuple(jax.devices() if devices is None else devices)
     groups = groups_for(cfg.n_out, len(devices))
     if groups == 1:
-        return fit(state, X, Y)
+        return fit(state, X, Y, chunk=chunk)
+    dt = state.params.w_gen.dtype
+    X, Y = X.astype(dt), Y.astype(dt)
     # a sample non-finite anywhere is skipped by every group, as by the whole model
     ok = jnp.all(jnp.isfinite(X), 1) & jnp.all(jnp.isfinite(Y), 1)
     X = jnp.where(ok[:, None], X, jnp.nan)
-    Yg = jnp.moveaxis(Y.reshape(Y.shape[0], groups, -1), 1, 0)
-    out, Yp = _sharded_fit(devices[:groups])(split_outputs(state, groups), X, Yg)
-    return merge_outputs(out), jnp.moveaxis(Yp, 0, 1).reshape(Y.shape)
+    sharded = _sharded_fit(devices[:groups])
+
+    def chunk_fn(s, xs, ys, valid):  # ys: (T, G, n_out/G), time-major for the chunks
+        out, yp = sharded(s, xs, jnp.moveaxis(ys, 1, 0), valid)
+        return out, jnp.moveaxis(yp, 0, 1)
+
+    Yt = Y.reshape(Y.shape[0], groups, -1)
+    out, Yp = grow.fit_chunked(chunk_fn, split_outputs(state, groups), X, Yt, chunk)
+    return merge_outputs(out), Yp.reshape(Y.shape)

@@ -38,6 +38,15 @@ class LWPRConfig:
       linear_cache: keep each RF's prediction as a linear model (``rf.lin``), so that a
         prediction without confidence is one pass over all slots. It pays where every step
         predicts over all RFs (cutoff 0, the closed loop) and costs the updates a little.
+      capacity_limit: the most RF slots per output the model may grow to (None: no limit).
+      reg_limit: the most PLS directions an RF may have (≤ N; the reference's R_max = N).
+      active_limit: the largest active set the model may grow to (None: the capacity).
+
+    ``capacity``, ``max_reg`` and ``active_size`` are the allocated shapes; the three limits
+    are the ceilings they may grow to between compiled chunks (`jlwpr.resize`,
+    ``docs/growth.md``). An RF refused, an active set saturated or a PLS direction withheld
+    below its limit is a signal to grow; at the limit it is counted (``n_refused``,
+    ``n_saturated``, ``n_capped``).
     """
 
     n_in: int
@@ -52,6 +61,9 @@ class LWPRConfig:
     prune: str = "narrower"
     metric_optimizer: Callable[..., Any] | None = None
     linear_cache: bool = False
+    capacity_limit: int | None = None
+    reg_limit: int = 0
+    active_limit: int | None = None
 
     @property
     def lin_size(self) -> int:
@@ -62,6 +74,11 @@ class LWPRConfig:
     def top_k(self) -> int:
         """The static active-set size actually used: min(active_size, capacity)."""
         return min(self.active_size, self.capacity)
+
+    @property
+    def max_directions(self) -> int:
+        """The PLS depth an RF may reach: min(N, reg_limit) (N if no limit was set)."""
+        return min(self.n_in, self.reg_limit) if self.reg_limit else self.n_in
 
     @property
     def metric_shape(self) -> tuple[int, ...]:
@@ -349,12 +366,15 @@ def make_config(
     prune: str = "narrower",
     metric_optimizer: Callable[..., Any] | None = None,
     linear_cache: bool = False,
+    capacity_limit: int | None = None,
+    reg_limit: int | None = None,
+    active_limit: int | None = None,
 ) -> LWPRConfig:
-    """Validate the static switches and shapes and return an :class:`LWPRConfig`.
+    """Validate the static switches, shapes and limits and return an :class:`LWPRConfig`.
 
     Raises:
-      ValueError: on a non-positive size, ``capacity < 2``, ``max_reg`` outside [1, n_in], an
-        unknown kernel or pruning rule.
+      ValueError: on a non-positive size, ``capacity < 2``, ``max_reg`` outside [1, n_in], a
+        size above its limit, an unknown kernel or pruning rule.
     """
 
     def _int(name: str, v: Any, lo: int) -> int:
@@ -376,6 +396,17 @@ def make_config(
         raise ValueError(f"prune must be one of {PRUNE_RULES}, got {prune!r}")
     if metric_optimizer is not None and not callable(metric_optimizer):
         raise ValueError("metric_optimizer must be None or a callable params -> optax transform")
+    reg_limit = n_in if reg_limit is None else _int("max_reg", reg_limit, 1)
+    if reg_limit > n_in:
+        raise ValueError(f"max_reg must be <= n_in = {n_in}, got {reg_limit}")
+    if capacity_limit is not None:
+        capacity_limit = _int("capacity_limit", capacity_limit, 2)
+    if active_limit is not None:
+        active_limit = _int("active_limit", active_limit, 2)
+    for name, size, lim in (("capacity", capacity, capacity_limit), ("max_reg", max_reg, reg_limit),
+                            ("active_size", active_size, active_limit)):
+        if lim is not None and size > lim:
+            raise ValueError(f"{name} = {size} exceeds its limit {lim}")
     return LWPRConfig(
         n_in=n_in,
         n_out=n_out,
@@ -389,4 +420,7 @@ def make_config(
         prune=prune,
         metric_optimizer=metric_optimizer,
         linear_cache=bool(linear_cache),
+        capacity_limit=capacity_limit,
+        reg_limit=reg_limit,
+        active_limit=active_limit,
     )

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from . import kernels
-from .params import LWPRConfig
+from .params import LWPRConfig, check_input_array
 from .regression import project, used_directions
 from .state import LWPRState, RFState, RFStore, fields, layout, store_distances, take_rows
 
@@ -235,8 +235,10 @@ def predict(
 
     Args:
       state: the model.
-      x: (n_in,) or (B, n_in) raw inputs (a batch is mapped sequentially; ``jax.vmap`` works
-        too).
+      x: (n_in,) or (B, n_in) raw inputs. For many queries pass the batch: it is mapped
+        sequentially (``lax.map``), in memory O(capacity) whatever B, and compiles once per
+        B. Do not ``jax.vmap`` the single-query call over a large batch: vmap evaluates every
+        query's pass over all slots at once (10,000 queries × 9,000 slots asked for 59 GB).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
       conf: also return the confidence bounds (spec §4). Without them, a model with
         ``linear_cache`` predicts in one pass over the linear models of all K_max RFs.
@@ -251,6 +253,7 @@ def predict(
       (times norm_out), as in the reference.
     """
     cfg = state.config
+    check_input_array("x", x)
     x = jnp.asarray(x)
     if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
         raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")

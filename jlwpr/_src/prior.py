@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import add_prune, kernels
+from . import add_prune, grow, kernels
 from .params import check_input_array
 from .predict import _predict_one, predict_store, slot_sums, weighted_mean
 from .state import LWPRState, store_distances
@@ -34,8 +34,10 @@ class PriorLearner(NamedTuple):
     """LWPR with a prior, as pure functions over an `LWPRState` (cf. optax's transformations).
 
     ``predict(state, x, cutoff=0.0) -> (y, state)``, ``update(state, x, y) -> (state, yp)`` and
-    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently. They compile
-    once per prior function (it is static); the state and kappa are traced.
+    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently. Called
+    eagerly, the model grows as with `jlwpr.update` and `jlwpr.fit` (``fit`` in chunks); inside
+    ``jit`` it keeps its sizes. They compile once per prior function (it is static) and size;
+    the state and kappa are traced.
     """
 
     predict: Callable[..., tuple[jax.Array, LWPRState]]
@@ -174,13 +176,18 @@ def prior_learner(
     static = dict(prior=prior, mode=mode, jacobian=jacobian)
 
     def predict(state: LWPRState, x: Any, cutoff: Any = 0.0) -> tuple[jax.Array, LWPRState]:
-        return _predict(state, x, cutoff, kappa, **static)
+        if grow.is_traced(state, x, cutoff, kappa):
+            return _predict(state, x, cutoff, kappa, **static)
+        state, y = grow.run_growing(lambda s: _predict(s, x, cutoff, kappa, **static)[::-1], state)
+        return y, state
 
     def update(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]:
-        return _update(state, x, y, kappa, **static)
+        if grow.is_traced(state, x, y, kappa):
+            return _update(state, x, y, kappa, **static)
+        return grow.run_growing(lambda s: _update(s, x, y, kappa, **static), state)
 
-    def fit(state: LWPRState, X: Any, Y: Any) -> tuple[LWPRState, jax.Array]:
-        return _fit(state, X, Y, kappa, **static)
+    def fit(state: LWPRState, X: Any, Y: Any, *, chunk: int = grow.DEFAULT_CHUNK):
+        return _fit(state, X, Y, kappa, chunk=chunk, **static)
 
     return PriorLearner(predict=predict, update=update, fit=fit, prior=prior, mode=mode)
 
@@ -216,12 +223,12 @@ def _predict_impl(state, x, cutoff, kappa, *, prior, mode, jacobian):
     return weighted_mean(sw, swy) * p.norm_out, state
 
 
-def _update_impl(state, x, y, kappa, *, prior, mode, jacobian):
+def _update_impl(state, x, y, kappa, valid=True, *, prior, mode, jacobian):
     x = _as_input(state, x)
     check_input_array("y", y)
     y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
     if prior is None:
-        return update_impl(state, x, y)
+        return update_impl(state, x, y, valid=valid)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     if mode == "taylor":
         # one distance pass serves the creation check and the update (both at x̂ when finite;
@@ -229,25 +236,39 @@ def _update_impl(state, x, y, kappa, *, prior, mode, jacobian):
         xn = jnp.where(finite, x, 0.0) / state.params.norm_in
         q = store_distances(state.config, state.store, xn)
         state, new, _ = _create(state, x, x / state.params.norm_in, jnp.min(q, axis=1), prior,
-                                kappa, jacobian, allow=finite)
+                                kappa, jacobian, allow=finite & valid)
         q = jnp.where(new, jnp.zeros((), q.dtype), q)
         # the creation above is this mode's: the reference's template rule never adds here
-        return update_impl(state, x, y, q, add=False)
+        return update_impl(state, x, y, q, add=False, valid=valid)
     mean = _prior_value(prior, jnp.where(finite, x, 0.0), state.config.n_out)
-    state, yp = update_impl(state, x, y - mean)
+    state, yp = update_impl(state, x, y - mean, valid=valid)
     return state, yp + mean
 
 
-def _fit_impl(state, X, Y, kappa, **static):
+def _fit_chunk_impl(state, X, Y, valid, kappa, **static):
+    return jax.lax.scan(
+        lambda s, xyv: _update_impl(s, *xyv[:2], kappa, xyv[2], **static), state, (X, Y, valid)
+    )
+
+
+_predict = jax.jit(_predict_impl, static_argnames=_STATIC)
+_update = jax.jit(_update_impl, static_argnames=_STATIC)
+_fit_chunk = jax.jit(_fit_chunk_impl, static_argnames=_STATIC)
+
+
+def _fit(state, X, Y, kappa, *, chunk=grow.DEFAULT_CHUNK, **static):
+    """`update` over a stream in compiled chunks, growing the model between them (as
+    `jlwpr.fit`; inside ``jit``/``vmap``, one scan at the model's limits)."""
     dt = state.params.w_gen.dtype
     check_input_array("X", X)
     check_input_array("Y", Y)
     X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
     if Y.ndim == 1:
         Y = Y[:, None]
-    return jax.lax.scan(lambda s, xy: _update_impl(s, *xy, kappa, **static), state, (X, Y))
 
+    def chunk_fn(s, xs, ys, v):
+        return _fit_chunk(s, xs, ys, v, kappa, **static)
 
-_predict = jax.jit(_predict_impl, static_argnames=_STATIC)
-_update = jax.jit(_update_impl, static_argnames=_STATIC)
-_fit = jax.jit(_fit_impl, static_argnames=_STATIC)
+    if grow.is_traced(state, X, Y, kappa):
+        return chunk_fn(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
+    return grow.fit_chunked(chunk_fn, state, X, Y, chunk)

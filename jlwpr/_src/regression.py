@@ -107,7 +107,8 @@ def update_rf(
       w, dwdq, ddwdqdq: activation and its q-derivatives at x̂.
 
     Returns:
-      (rf', yp_rf): the updated RF and its a-posteriori prediction ŷ_post + beta0.
+      (rf', yp_rf, capped): the updated RF, its a-posteriori prediction ŷ_post + beta0, and
+      whether it needed a PLS direction beyond ``cfg.max_reg`` (`check_add_projection`).
     """
     N, R = cfg.n_in, cfg.max_reg
     dt = x.dtype
@@ -188,7 +189,7 @@ def update_rf(
         rf = update_metric(cfg, params, rf, x, w, dwdq, ddwdqdq, e_cv_R, e, s_new)
 
     # (d) add a PLS direction, (e) counters
-    rf = check_add_projection(cfg, params, rf)
+    rf, capped = check_add_projection(cfg, params, rf)
     regmask = jr < rf.n_reg
     n_data = jnp.where(regmask, rf.lam * rf.n_data + 1.0, rf.n_data)
     tau = params.tau_lambda
@@ -196,7 +197,7 @@ def update_rf(
     rf = rf._replace(n_data=n_data, lam=lam)
     if cfg.linear_cache:
         rf = rf._replace(lin=linear_model(cfg, rf))
-    return rf, yp_rf
+    return rf, yp_rf, capped
 
 
 def metric_gradient(
@@ -293,29 +294,41 @@ def update_metric(
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok1, a, b), new, rf)
 
 
-def check_add_projection(cfg: LWPRConfig, params: LWPRParams, rf: RFState) -> RFState:
+def check_add_projection(
+    cfg: LWPRConfig, params: LWPRParams, rf: RFState
+) -> tuple[RFState, jax.Array]:
     """Add PLS direction R+1 if the CV error of stage R fell enough (spec §3.2d).
 
     Condition: R < min(N, R_max), MSE_R < add_threshold · MSE_{R−1}, n_data_R > 0.99 n_data₁,
     n_data_R (1 − λ_R) > 0.5, with MSE_j = sum_e_cv2_j / sum_w_j + 1e-10. For R = 1 (only for
     seeded RFs, the reference reads out of bounds) MSE₀ is taken as +inf. The new direction is
     u = p = e_{R+1}, SSs2 = init_S2, sum_w = 1e-10, λ = init_lambda, all else 0; SSp := 0.
+
+    R_max is N, as in the reference; the RF's arrays hold ``cfg.max_reg`` directions.
+
+    Returns:
+      (rf', capped): ``capped`` is True where the condition holds but the arrays are full
+      (R = ``cfg.max_reg``): below ``cfg.max_directions`` the signal to grow them
+      (`jlwpr.resize`), at that limit a direction withheld.
     """
     N, R = cfg.n_in, cfg.max_reg
-    if min(N, R) < 2:
-        return rf
+    if N < 2:
+        return rf, jnp.zeros((), bool)
     dt = rf.beta0.dtype
     k = rf.n_reg  # index of the new direction
     last = jnp.maximum(k - 1, 0)
     prev = jnp.maximum(k - 2, 0)
     mse_r = rf.sum_e_cv2[last] / rf.sum_w[last] + 1e-10
     mse_r1 = jnp.where(k > 1, rf.sum_e_cv2[prev] / rf.sum_w[prev] + 1e-10, jnp.inf)
-    add = (
-        (k < min(N, R))
+    want = (
+        (k < N)
         & (mse_r < params.add_threshold * mse_r1)
         & (rf.n_data[last] > 0.99 * rf.n_data[0])
         & (rf.n_data[last] * (1.0 - rf.lam[last]) > 0.5)
     )
+    add = want & (k < R)
+    if R < 2:
+        return rf, want
     kk = jnp.minimum(k, R - 1)
     sel = (jnp.arange(R) == kk) & add
     e_k = jax.nn.one_hot(kk, N, dtype=dt)
@@ -341,4 +354,4 @@ def check_add_projection(cfg: LWPRConfig, params: LWPRParams, rf: RFState) -> RF
         H=put(rf.H, zR),
         r=put(rf.r, zR),
         SSp=jnp.where(add, zR, rf.SSp),
-    )
+    ), want & ~add

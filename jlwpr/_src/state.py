@@ -181,9 +181,13 @@ class LWPRState(NamedTuple):
     params: LWPRParams  #: numeric hyperparameters (array leaves).
     n_data: jax.Array  #: () int32, accepted samples.
     n_skipped: jax.Array  #: () int32, samples skipped because x or y was not finite.
-    n_refused: jax.Array  #: (n_out,) int32, RFs refused because the capacity was full.
+    n_refused: jax.Array  #: (n_out,) int32, RFs refused because the capacity was full (at its
+    #: limit; a non-finite RF is counted in ``n_rejected``).
     n_pruned: jax.Array  #: (n_out,) int32, pruned RFs.
     n_saturated: jax.Array  #: (n_out,) int32, updates whose active set was full (see deviations).
+    n_capped: jax.Array  #: (n_out,) int32, updates in which an RF needed a PLS direction
+    #: beyond ``max_reg``.
+    n_rejected: jax.Array  #: (n_out,) int32, new RFs rejected because their model was not finite.
     config: LWPRConfig  #: static shapes and switches.
 
     @property
@@ -256,17 +260,21 @@ def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFStore:
     )
 
 
+INITIAL_CAPACITY = 64  #: RF slots per output allocated by `init` (below a smaller limit).
+INITIAL_ACTIVE = 8  #: active-set size allocated by `init`.
+
+
 def init(
     n_in: int,
     n_out: int = 1,
     *,
-    capacity: int = 256,
+    capacity: int | None = None,
     max_reg: int | None = None,
     diag_only: bool = True,
     meta: bool = False,
     update_D: bool = True,
     kernel: str = "gaussian",
-    active_size: int = 64,
+    active_size: int | None = None,
     prune: str = "narrower",
     metric_optimizer: Any = None,
     linear_cache: bool = False,
@@ -274,15 +282,23 @@ def init(
     dtype: Any = None,
     **hyper: Any,
 ) -> LWPRState:
-    """Create an empty LWPR model (spec §2 defaults; spec §8 fixed-capacity layout).
+    """Create an empty LWPR model (spec §2 defaults; spec §8 layout; ``docs/growth.md``).
+
+    The sizes are ceilings, not allocations: the model starts with ``INITIAL_CAPACITY`` slots
+    per output, an active set of ``INITIAL_ACTIVE`` and two PLS directions per RF, and `fit`
+    (and the prior learner's and the closed loop's chunked runs) grow them between compiled
+    chunks, exactly: a run that grows equals a run that started at its limits.
 
     Args:
       n_in: input dimension N.
       n_out: number of outputs.
-      capacity: K_max RF slots per output.
-      max_reg: R_max PLS directions per RF (default N, as the reference).
+      capacity: the most RF slots per output (None: no limit); RFs beyond it are refused and
+        counted in ``n_refused``.
+      max_reg: R_max PLS directions per RF (default N, as the reference); a direction beyond
+        it is withheld and counted in ``n_capped``.
       diag_only, meta, update_D, kernel: the reference's switches (spec §2).
-      active_size: static top-k size of the active set visited by an update / prediction.
+      active_size: the largest active set an update visits (None: the capacity); a surplus of
+        RFs with w > 0.001 is counted in ``n_saturated``.
       prune: ``"narrower"`` (default; doc/Matlab) or ``"wider"`` (C library).
       metric_optimizer: None (reference rule) or ``params -> optax.GradientTransformation``.
       linear_cache: keep each RF's prediction as a linear model (``rf.lin``): predictions
@@ -303,16 +319,26 @@ def init(
     cfg = make_config(
         n_in,
         n_out,
-        capacity=capacity,
-        max_reg=max_reg,
+        capacity=2,
+        max_reg=1,
         diag_only=diag_only,
         meta=meta,
         update_D=update_D,
         kernel=kernel,
-        active_size=active_size,
+        active_size=2,
         prune=prune,
         metric_optimizer=metric_optimizer,
         linear_cache=linear_cache,
+        capacity_limit=capacity,
+        reg_limit=max_reg,
+        active_limit=active_size,
+    )
+    K = min(INITIAL_CAPACITY, cfg.capacity_limit or INITIAL_CAPACITY)
+    cfg = dataclasses.replace(
+        cfg,
+        capacity=K,
+        max_reg=min(2, cfg.max_directions),
+        active_size=min(INITIAL_ACTIVE, K, cfg.active_limit or K),
     )
     if params is None:
         params = make_params(n_in, n_out, diag_only=diag_only, dtype=dtype, **hyper)
@@ -333,6 +359,8 @@ def init(
         n_refused=zo,
         n_pruned=zo,
         n_saturated=zo,
+        n_capped=zo,
+        n_rejected=zo,
         config=cfg,
     )
 

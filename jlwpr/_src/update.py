@@ -3,15 +3,24 @@
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from . import add_prune, kernels
-from .params import LWPRConfig, LWPRParams
+from . import add_prune, grow, kernels
+from .params import LWPRConfig, LWPRParams, check_input_array
 from .regression import update_rf
 from .state import LWPRState, RFStore, fields, layout, put_rows, store_distances, take_rows
+
+
+class Flags(NamedTuple):
+    """Per-output events of one update, each (n_out,) bool, summed into the state's counters."""
+
+    refused: jax.Array  #: an RF was due but the store was full.
+    pruned: jax.Array  #: an RF was pruned.
+    saturated: jax.Array  #: more RFs had w > 0.001 than the active set holds.
+    capped: jax.Array  #: an updated RF needed a PLS direction beyond ``max_reg``.
 
 
 def update_store(
@@ -43,8 +52,8 @@ def update_store(
         nothing, and a refusal is the caller's to count).
 
     Returns:
-      (store', ŷ_p, refused, pruned, saturated): the new store, the (n_out,) a-posteriori
-      predictions (normalised) and three (n_out,) flags for the counters.
+      (store', ŷ_p, flags): the new store, the (n_out,) a-posteriori predictions (normalised)
+      and the (n_out,) :class:`Flags` for the counters.
     """
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
@@ -64,10 +73,11 @@ def update_store(
     wf, dwf, ddwf = (jnp.where(live, a, 0.0) for a in (wf, dwf, ddwf))
     wk = wf.reshape(O, A)
     yf = jnp.repeat(y, A)
-    new, yp_rf = jax.vmap(lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c))(
-        sub, yf, wf, dwf, ddwf
-    )
+    new, yp_rf, capped = jax.vmap(
+        lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c)
+    )(sub, yf, wf, dwf, ddwf)
     upd = ok & (wf > 0.001)
+    capped = jnp.any((upd & capped).reshape(O, A), axis=1)
     new = add_prune.tree_where(upd, new, sub)
     rows = lay.pack(new, store.f.dtype)
     contrib = (upd & new.trustworthy).reshape(O, A)
@@ -116,7 +126,7 @@ def update_store(
     store = put_rows(store, g, rows)
     if add:
         store = put_rows(store, slot, new_rows, drop=True)
-    return store, yp, refused, do_prune, saturated
+    return store, yp, Flags(refused, do_prune, saturated, capped)
 
 
 def _check_xy(cfg: LWPRConfig, x: jax.Array, y: jax.Array) -> None:
@@ -127,9 +137,15 @@ def _check_xy(cfg: LWPRConfig, x: jax.Array, y: jax.Array) -> None:
 
 
 def update_impl(
-    state: LWPRState, x: Any, y: Any, q: jax.Array | None = None, add: bool = True
+    state: LWPRState,
+    x: Any,
+    y: Any,
+    q: jax.Array | None = None,
+    add: bool = True,
+    valid: jax.Array | bool = True,
 ) -> tuple[LWPRState, jax.Array]:
-    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`)."""
+    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`); where
+    ``valid`` is False (the padding of a chunk) the state is returned unchanged."""
     cfg, p = state.config, state.params
     dt = p.w_gen.dtype
     x = jnp.asarray(x, dt)
@@ -137,28 +153,31 @@ def update_impl(
     if y.ndim == 0 and cfg.n_out == 1:
         y = y[None]
     _check_xy(cfg, x, y)
-    ok = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    ok = finite & valid
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
-    store, yp, refused, pruned, sat = update_store(cfg, p, state.store, xn, yn, ok, q, add)
+    store, yp, fl = update_store(cfg, p, state.store, xn, yn, ok, q, add)
     i32 = jnp.int32
     state = state._replace(
         store=store,
         n_data=state.n_data + ok.astype(i32),
-        n_skipped=state.n_skipped + (~ok).astype(i32),
-        n_refused=state.n_refused + refused.astype(i32),
-        n_pruned=state.n_pruned + pruned.astype(i32),
-        n_saturated=state.n_saturated + sat.astype(i32),
+        n_skipped=state.n_skipped + (~finite & valid).astype(i32),
+        n_refused=state.n_refused + fl.refused.astype(i32),
+        n_pruned=state.n_pruned + fl.pruned.astype(i32),
+        n_saturated=state.n_saturated + fl.saturated.astype(i32),
+        n_capped=state.n_capped + fl.capped.astype(i32),
     )
     return state, yp * p.norm_out
 
 
-@jax.jit
 def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax.Array]:
     """One LWPR update with the sample (x, y) (``lwpr_update``, spec §3).
 
     Each output's RF set is updated independently. A sample with a non-finite entry in x or y
-    is skipped and counted in ``n_skipped``; the state is otherwise unchanged.
+    is skipped and counted in ``n_skipped``; the state is otherwise unchanged. Called eagerly,
+    the model grows when the update needs it (``docs/growth.md``); inside ``jit`` it keeps its
+    sizes (allocate them first with `jlwpr.at_limits` or `jlwpr.resize`).
 
     Args:
       state: the model.
@@ -169,26 +188,62 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
       (state', yp): the new model and the a-posteriori prediction (n_out,) made during the
       update (spec §3.4: only updated, trustworthy RFs; 0 if there are none).
     """
-    return update_impl(state, x, y)
+    check_input_array("x", x)
+    check_input_array("y", y)
+    if grow.is_traced(state, x, y):
+        return _update(state, x, y)
+    return grow.run_growing(lambda s: _update(s, x, y), state)
 
 
-@jax.jit
-def fit(state: LWPRState, X: jax.Array, Y: jax.Array) -> tuple[LWPRState, jax.Array]:
-    """Feed a stream of samples in order, as one ``lax.scan`` of :func:`update`.
+_update = jax.jit(update_impl)
+
+
+def fit(
+    state: LWPRState, X: jax.Array, Y: jax.Array, *, chunk: int = grow.DEFAULT_CHUNK
+) -> tuple[LWPRState, jax.Array]:
+    """Feed a stream of samples in order: :func:`update` per sample, in compiled chunks.
+
+    Called eagerly, the samples run as jitted ``lax.scan`` s of ``chunk`` samples, and the
+    model grows between them (``docs/growth.md``): its capacity, active set and PLS depth
+    follow what it needs, up to the limits given to `init`, and the result is that of a model
+    allocated at those limits. Inside ``jit`` or ``vmap`` sizes cannot change: the model is
+    resized to its limits (`grow.at_limits`) and run as one scan.
 
     Args:
       state: the model.
       X: (T, n_in) inputs; Y: (T, n_out) targets ((T,) accepted for n_out = 1).
+      chunk: samples per compiled chunk (one compilation per chunk length and size).
 
     Returns:
       (state', Yp): the final model and the (T, n_out) a-posteriori predictions.
     """
+    check_input_array("X", X)
+    check_input_array("Y", Y)
     dt = state.params.w_gen.dtype
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)
     if Y.ndim == 1:
         Y = Y[:, None]
-    return jax.lax.scan(lambda s, xy: update_impl(s, xy[0], xy[1]), state, (X, Y))
+    cfg = state.config
+    if X.ndim != 2 or X.shape[1:] != (cfg.n_in,) or Y.shape != (X.shape[0], cfg.n_out):
+        raise ValueError(
+            f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape} and {Y.shape}"
+        )
+    if grow.is_traced(state, X, Y):
+        return _fit_chunk(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    return grow.fit_chunked(_fit_chunk, state, X, Y, chunk)
+
+
+@jax.jit
+def _fit_chunk(
+    state: LWPRState, X: jax.Array, Y: jax.Array, valid: jax.Array
+) -> tuple[LWPRState, jax.Array]:
+    """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``."""
+    return jax.lax.scan(
+        lambda s, xyv: update_impl(s, xyv[0], xyv[1], valid=xyv[2]), state, (X, Y, valid)
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("output",))
@@ -208,7 +263,8 @@ def add_rf(
     free slot with the init metric (init_D, init_alpha). With ``slope``, the RF is seeded as if κ
     samples had produced the model, predicts exactly that model from birth and counts as
     trustworthy; without, it is the reference's fresh RF (beta0 = value/norm_out, R = 2).
-    If the capacity is full, the RF is refused and counted in ``n_refused``.
+    If the capacity is full, the RF is refused and counted in ``n_refused``; an RF whose model
+    is not finite is rejected and counted in ``n_rejected``.
 
     Args:
       state: the model.
@@ -242,8 +298,6 @@ def add_rf(
     O = cfg.n_out
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
     do = jnp.arange(O) == output
-    store, _, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
-    return state._replace(
-        store=store,
-        n_refused=state.n_refused + refused.astype(jnp.int32),
-    )
+    store, written, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
+    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32))
+    return add_prune.count_rejected(state, do, written, refused)

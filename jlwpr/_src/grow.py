@@ -1,0 +1,191 @@
+"""Sizes that follow the live model: resizing a state and running chunks that grow it.
+
+A model's arrays have three sizes (``LWPRConfig``): K RF slots per output (``capacity``), R PLS
+directions per RF (``max_reg``) and A active slots per update (``active_size``), each with a
+ceiling (``capacity_limit``, ``reg_limit``, ``active_limit``). A compiled chunk runs at fixed
+sizes; when it needed more than a size below its ceiling (an RF refused, an active set
+saturated, a PLS direction withheld: the counters rose), the chunk is run again from its start
+on a state resized to the next size. Resizing only appends empty slots and zero directions,
+which every computation ignores (masked sums, first-free slots, the top-k by index), so a run
+that grows computes what a run started at the ceilings computes (``docs/growth.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .state import LWPRState, fields, layout
+
+FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
+DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.
+_R_FIELDS = ("U", "P", "SXresYres", "SSXres", "beta", "SSs2", "SSYres", "sum_w", "n_data",
+             "lam", "sum_e_cv2", "H", "r")  #: RF fields with a leading PLS-direction axis.
+_COUNTERS = ("n_refused", "n_saturated", "n_capped")
+
+
+def _ceilings(cfg) -> tuple[float, int, float]:
+    K = cfg.capacity_limit or math.inf
+    return K, cfg.max_directions, min(cfg.active_limit or math.inf, K)
+
+
+def resize(
+    state: LWPRState,
+    *,
+    capacity: int | None = None,
+    max_reg: int | None = None,
+    active_size: int | None = None,
+) -> LWPRState:
+    """The same model with larger arrays (any leading batch axes; no computation changes).
+
+    New slots are empty and new PLS directions zero, as in a model that was created with these
+    sizes. Sizes only grow, up to the config's limits.
+
+    Raises:
+      ValueError: if a size shrinks or exceeds its limit.
+    """
+    cfg = state.config
+    new = dict(capacity=capacity or cfg.capacity, max_reg=max_reg or cfg.max_reg,
+               active_size=active_size or cfg.active_size)
+    for name, lim in zip(new, _ceilings(cfg), strict=True):
+        old = getattr(cfg, name)
+        if not old <= new[name] <= lim:
+            raise ValueError(f"{name} can grow from {old} up to {lim}, got {new[name]}")
+    ncfg = dataclasses.replace(cfg, **new)
+    store = state.store
+    if ncfg.max_reg != cfg.max_reg:
+        rfs = state.rfs
+        pad = ncfg.max_reg - cfg.max_reg
+        lead = rfs.c.ndim - 1
+
+        def grow_r(name: str, a: jax.Array) -> jax.Array:
+            if name not in _R_FIELDS:
+                return a
+            widths = [(0, 0)] * a.ndim
+            widths[lead] = (0, pad)
+            return jnp.pad(a, widths)
+
+        rfs = rfs._replace(**{k: grow_r(k, v) for k, v in rfs._asdict().items()})
+        packed = layout(ncfg).pack(rfs, store.f.dtype)
+        store = jax.tree_util.tree_map(
+            lambda a: a.reshape(a.shape[:-3] + (a.shape[-3] * a.shape[-2], a.shape[-1])), packed
+        )
+    if ncfg.capacity != cfg.capacity:
+        O, pad = cfg.n_out, ncfg.capacity - cfg.capacity
+
+        def grow_k(a: jax.Array) -> jax.Array:
+            a = a.reshape(a.shape[:-2] + (O, cfg.capacity, a.shape[-1]))
+            widths = [(0, 0)] * a.ndim
+            widths[-2] = (0, pad)
+            a = jnp.pad(a, widths)
+            return a.reshape(a.shape[:-3] + (O * ncfg.capacity, a.shape[-1]))
+
+        store = jax.tree_util.tree_map(grow_k, store)
+    return state._replace(store=store, config=ncfg)
+
+
+def at_limits(state: LWPRState) -> LWPRState:
+    """``state`` resized to its ceilings (the capacity only where it has one): what a run inside
+    ``jit`` or ``vmap`` uses, since a traced run cannot grow."""
+    K, R, A = _ceilings(state.config)
+    cfg = state.config
+    K = cfg.capacity if K == math.inf else int(K)
+    A = min(A, K)
+    return resize(state, capacity=K, max_reg=R, active_size=int(A))
+
+
+def headroom(state: LWPRState) -> LWPRState:
+    """``state`` with its capacity doubled (within the limit) while any output is fuller than
+    ``FILL``: fewer chunks to run twice."""
+    cfg = state.config
+    K_lim = _ceilings(cfg)[0]
+    active = np.asarray(state.store.i[..., fields(cfg).active.offset])
+    live = int(active.reshape(-1, cfg.n_out, cfg.capacity).sum(-1).max())
+    K = cfg.capacity
+    while live > FILL * K and K < K_lim:
+        K = int(min(2 * K, K_lim))
+    return state if K == cfg.capacity else resize(state, capacity=K)
+
+
+def counters(state: LWPRState) -> np.ndarray:
+    """The overflow counters (refused, saturated, capped) summed over batch and outputs."""
+    return np.array([int(np.sum(getattr(state, k))) for k in _COUNTERS])
+
+
+def next_sizes(cfg, before: np.ndarray, after: np.ndarray) -> dict[str, int]:
+    """The sizes a chunk that moved the counters from ``before`` to ``after`` needed: each size
+    below its ceiling whose counter rose doubles (within the ceiling); {} if none."""
+    K_lim, R_lim, A_lim = _ceilings(cfg)
+    rose = after > before
+    out: dict[str, int] = {}
+    if rose[0] and cfg.capacity < K_lim:
+        out["capacity"] = int(min(2 * cfg.capacity, K_lim))
+    if rose[1] and cfg.top_k < A_lim:
+        A = int(min(2 * cfg.top_k, A_lim))
+        out["active_size"] = A
+        if A > cfg.capacity:
+            out["capacity"] = max(out.get("capacity", 0), A)
+    if rose[2] and cfg.max_reg < R_lim:
+        out["max_reg"] = int(min(2 * cfg.max_reg, R_lim))
+    return out
+
+
+def run_growing(
+    run: Callable[[Any], tuple[Any, Any]],
+    carry: Any,
+    get: Callable[[Any], LWPRState] = lambda c: c,
+    put: Callable[[Any, LWPRState], Any] = lambda c, s: s,
+) -> tuple[Any, Any]:
+    """``run(carry)`` (one compiled chunk) on a model that grows until the chunk fits.
+
+    ``get``/``put`` read and replace the `LWPRState` inside ``carry`` (e.g. a closed loop's
+    state). Before the chunk the capacity gets headroom (`headroom`); if the chunk overflowed a
+    size below its ceiling, the chunk is run again from ``carry`` resized (`next_sizes`), so
+    the result is that of a model at its ceilings.
+    """
+    carry = put(carry, headroom(get(carry)))
+    before = counters(get(carry))
+    while True:
+        out_carry, out = run(carry)
+        sizes = next_sizes(get(carry).config, before, counters(get(out_carry)))
+        if not sizes:
+            return out_carry, out
+        carry = put(carry, resize(get(carry), **sizes))
+
+
+def is_traced(*trees: Any) -> bool:
+    """Whether any leaf is a tracer (inside ``jit``/``vmap``, where sizes cannot grow)."""
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(trees))
+
+
+def fit_chunked(
+    chunk_fn: Callable[..., tuple[LWPRState, jax.Array]],
+    state: LWPRState,
+    X: jax.Array,
+    Y: jax.Array,
+    chunk: int,
+) -> tuple[LWPRState, jax.Array]:
+    """Feed (X, Y) through ``chunk_fn(state, X_c, Y_c, valid_c)`` in chunks of ``chunk`` rows,
+    growing the model between them (`run_growing`). The last chunk is padded to the same length
+    with rows marked invalid (no recompilation)."""
+    T = X.shape[0]
+    n = min(chunk, T) if T else 1
+    outs = []
+    for start in range(0, T, n):
+        xs, ys = X[start : start + n], Y[start : start + n]
+        m = xs.shape[0]
+        valid = jnp.arange(n) < m
+        if m < n:
+            xs = jnp.concatenate([xs, jnp.zeros((n - m,) + xs.shape[1:], xs.dtype)])
+            ys = jnp.concatenate([ys, jnp.zeros((n - m,) + ys.shape[1:], ys.dtype)])
+        state, yp = run_growing(lambda s, xs=xs, ys=ys, v=valid: chunk_fn(s, xs, ys, v), state)
+        outs.append(yp[:m])
+    if not outs:
+        return state, jnp.zeros((0, state.config.n_out), state.params.w_gen.dtype)
+    return state, jnp.concatenate(outs)

@@ -1,0 +1,108 @@
+"""Sizes that follow the live model: a run that grows equals a run allocated at its limits."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_lwpr_utils import CONFIGS, cross_data, jlwpr
+
+SIZES = ("capacity", "max_reg", "active_size")
+
+
+def _same_sizes(a, b):
+    sizes = {k: max(getattr(a.config, k), getattr(b.config, k)) for k in SIZES}
+    return jlwpr.resize(a, **sizes), jlwpr.resize(b, **sizes)
+
+
+def _assert_states_equal(a, b, tol=1e-12):
+    a, b = _same_sizes(a, b)
+    for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=tol, atol=tol)
+
+
+@pytest.fixture(scope="module")
+def stream4():
+    """A 4-D stream on which some RFs need a third PLS direction."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (6000, 4))
+    Y = np.sin(2 * X[:, 0]) + X[:, 1] * X[:, 2] + 0.5 * X[:, 3] + rng.normal(0, 0.01, 6000)
+    return X, Y
+
+
+def test_growing_run_equals_run_at_limits(stream4):
+    """Capacity, active set and PLS depth all grow, and every leaf and prediction equals the run
+    that started at the limits (float64, 1e-12)."""
+    X, Y = stream4
+    s0 = jlwpr.init(4, 1, capacity=256, init_D=2.0, w_gen=0.2)
+    assert (s0.config.capacity, s0.config.max_reg, s0.config.active_size) == (64, 2, 8)
+    grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
+    big, yp_big = jlwpr.fit(jlwpr.at_limits(s0), X, Y, chunk=1000)
+    cfg = grown.config
+    assert big.config.capacity == 256 and big.config.max_reg == 4
+    assert cfg.capacity > 64 and cfg.max_reg > 2 and cfg.active_size > 8  # it did grow
+    n_reg = np.asarray(grown.rfs.n_reg)[np.asarray(grown.rfs.active)]
+    assert n_reg.max() == 3  # a direction that needed the larger arrays
+    np.testing.assert_allclose(np.asarray(yp), np.asarray(yp_big), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(grown, big)
+    for s in (grown, big):
+        assert int(s.n_refused.sum() + s.n_saturated.sum() + s.n_capped.sum()) == 0
+
+
+def test_hard_limits_are_counted_as_at_limits(stream4):
+    """At a ceiling the model refuses, saturates or withholds, counts it, and still equals the
+    run allocated at the ceilings."""
+    X, Y = stream4
+    s0 = jlwpr.init(4, 1, capacity=24, max_reg=2, active_size=4, init_D=2.0, w_gen=0.2)
+    grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
+    big, yp_big = jlwpr.fit(jlwpr.at_limits(s0), X, Y, chunk=1000)
+    assert grown.config.capacity == 24 and int(jlwpr.num_rfs(grown)[0]) == 24
+    assert int(grown.n_refused[0]) > 0 and int(grown.n_saturated[0]) > 0
+    assert int(grown.n_capped[0]) > 0
+    np.testing.assert_array_equal(grown.n_refused, big.n_refused)
+    np.testing.assert_array_equal(grown.n_saturated, big.n_saturated)
+    np.testing.assert_array_equal(grown.n_capped, big.n_capped)
+    np.testing.assert_allclose(np.asarray(yp), np.asarray(yp_big), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(grown, big)
+
+
+def test_withheld_directions_are_counted(stream4):
+    """With max_reg = 2 the RFs that need a third direction are counted in n_capped."""
+    X, Y = stream4
+    s, _ = jlwpr.fit(jlwpr.init(4, 1, max_reg=2, init_D=2.0, w_gen=0.2), X, Y)
+    assert s.config.max_reg == 2
+    assert int(s.n_capped[0]) > 0
+
+
+def test_traced_fit_runs_at_its_limits_and_counts():
+    """Inside jit a model cannot grow: it runs at its limits, and with no capacity limit at its
+    allocation, counting the refusals (nothing silent)."""
+    X, Y = cross_data("B", 1)
+    X, Y = X[:1500], Y[:1500]
+    s0 = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    traced, _ = jax.jit(jlwpr.fit)(s0, X, Y)
+    assert traced.config.capacity == 96
+    _assert_states_equal(traced, jlwpr.fit(s0, X, Y)[0])
+    unlimited = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0})
+    small, _ = jax.jit(jlwpr.fit)(unlimited, X, Y)
+    grown, _ = jlwpr.fit(unlimited, X, Y)
+    assert small.config.capacity == 64 and int(small.n_refused[0]) > 0
+    assert grown.config.capacity > 64 and int(grown.n_refused[0]) == 0
+
+
+def test_resize_keeps_predictions_and_refuses_shrinking():
+    X, Y = cross_data("B", 2)
+    X, Y = X[:2000], Y[:2000]
+    s, _ = jlwpr.fit(jlwpr.init(2, 1, **CONFIGS["B"]), X, Y)
+    r = jlwpr.resize(s, capacity=2 * s.config.capacity, max_reg=2, active_size=32)
+    G = jnp.asarray(X[:50])
+    np.testing.assert_allclose(
+        np.asarray(jlwpr.predict(r, G, conf=True)[1]),
+        np.asarray(jlwpr.predict(s, G, conf=True)[1]),
+        rtol=1e-12,
+    )
+    np.testing.assert_array_equal(jlwpr.num_rfs(r), jlwpr.num_rfs(s))
+    with pytest.raises(ValueError, match="grow"):
+        jlwpr.resize(s, capacity=s.config.capacity // 2)
+    limited = jlwpr.init(2, 1, capacity=100)
+    with pytest.raises(ValueError, match="up to 100"):
+        jlwpr.resize(limited, capacity=128)
