@@ -1,0 +1,79 @@
+"""Throughput of `jlwpr.fit` with the library's default sizes on the 18-D Puma 560 stream.
+
+Usage::
+
+    python benchmarks/bench_growth.py [--samples 48000] [--outputs 6] [--out FILE.json]
+
+The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
+init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread. It
+prints the wall time of the first pass from an empty model (compilations and growth included),
+the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
+its counters and the nMSE of every 11th sample (held out). The same script runs unchanged on
+code from before growing sizes (``PYTHONPATH=<old checkout>``), for the side-by-side figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from dynamics.runtime import configure
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--samples", type=int, default=48000)
+    p.add_argument("--outputs", type=int, default=6, choices=(1, 6))
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    configure(threads=1)
+    import jax
+    import numpy as np
+
+    import dynamics
+    import jlwpr
+
+    X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), args.samples, seed=0)
+    Y = Y[:, : args.outputs]
+    test = np.zeros(len(X), bool)
+    test[::11] = True
+    Xtr, Ytr = X[~test], Y[~test]
+    state = jlwpr.init(18, args.outputs, capacity=1500, init_D=0.25, w_gen=0.2, init_alpha=50.0,
+                       norm_in=X.std(0), norm_out=Y.std(0))
+    t0 = time.perf_counter()
+    state, yp = jlwpr.fit(state, Xtr, Ytr)
+    jax.block_until_ready(yp)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    again, yp = jlwpr.fit(state, Xtr, Ytr)
+    jax.block_until_ready(yp)
+    steady = time.perf_counter() - t0
+    pred = np.asarray(jlwpr.predict(state, X[test]))
+    nmse = np.mean((pred - Y[test]) ** 2, 0) / Y[test].var(0)
+    cfg = again.config
+    out = dict(
+        samples=int(len(Xtr)),
+        outputs=args.outputs,
+        first_pass_s=first,
+        first_pass_per_s=len(Xtr) / first,
+        steady_per_s=len(Xtr) / steady,
+        sizes=dict(capacity=cfg.capacity, max_reg=cfg.max_reg, active_size=cfg.top_k),
+        n_rfs=np.asarray(jlwpr.num_rfs(state)).tolist(),
+        n_refused=np.asarray(state.n_refused).tolist(),
+        n_saturated=np.asarray(state.n_saturated).tolist(),
+        test_nmse=nmse.round(4).tolist(),
+        jax=jax.__version__,
+    )
+    print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
+          f"({out['first_pass_per_s']:.0f}/s incl. compilation), steady {out['steady_per_s']:.0f}"
+          f" samples/s; sizes {out['sizes']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
+          f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
