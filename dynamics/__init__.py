@@ -19,7 +19,15 @@ from dynamics.plant import (
 )
 from dynamics.priors import PRIOR_KINDS, make_prior, split_x
 from dynamics.rnea import rnea
-from dynamics.robot import Robot, armature, friction_coefficients, perturb, puma560
+from dynamics.robot import (
+    FRICTION_READINGS,
+    Robot,
+    armature,
+    friction_coefficients,
+    perturb,
+    puma560,
+    with_friction,
+)
 from dynamics.streams import sum_of_sines_stream
 
 __all__ = [
@@ -33,6 +41,7 @@ __all__ = [
     "PRIOR_KINDS",
     "make_prior",
     "split_x",
+    "FRICTION_READINGS",
     "Robot",
     "armature",
     "bias_forces",
@@ -48,4 +57,5 @@ __all__ = [
     "puma560",
     "rnea",
     "sum_of_sines_stream",
+    "with_friction",
 ]

@@ -119,6 +119,37 @@ def friction_coefficients(robot: Robot) -> tuple[jax.Array, jax.Array, jax.Array
     return robot.G**2 * robot.B, absg * robot.Tc[..., 0], absg * robot.Tc[..., 1]
 
 
+FRICTION_READINGS = ("rtb", "eq9", "none")
+"""Readings of the paper's friction (eq. 9, tau_f = C_f sign(qd) + V_f qd; spec `experiment.md`
+section 2): ``rtb``, RTB's ``rne`` convention, the motor-side constants seen at the joint through
+the gears (V_f = G^2 B, C_f = |G| Tc: 25 N m of Coulomb friction on joint 1); ``eq9``, eq. 9 read
+literally, RTB's B and Tc taken as joint-side constants as they stand (V_f = B, C_f = Tc, 60-80x
+smaller at the joint); ``none``, no friction."""
+
+
+def with_friction(robot: Robot, reading: str) -> Robot:
+    """The robot whose friction is the given reading of eq. 9 (`FRICTION_READINGS`).
+
+    The fields B and Tc stay motor-side constants, so everything built from a `Robot` (the
+    plants, `dynamics.friction`, the priors, `perturb`) follows: ``rtb`` returns ``robot``
+    unchanged; ``eq9`` sets B' = B / G^2 and Tc' = Tc / |G|, so that the joint-side constants
+    (`friction_coefficients`) are G^2 B' = B and |G| Tc' = Tc (equal to round-off); ``none``
+    sets B = Tc = 0. Armature (G^2 Jm) is not friction and is kept. Apply it to the nominal
+    robot (`puma560`), before `perturb`: applying ``eq9`` twice divides twice.
+
+    Raises:
+      ValueError: on an unknown reading.
+    """
+    if not isinstance(reading, str) or reading not in FRICTION_READINGS:
+        raise ValueError(f"friction reading must be one of {FRICTION_READINGS}, got {reading!r}.")
+    if reading == "rtb":
+        return robot
+    if reading == "none":
+        return robot._replace(B=jnp.zeros_like(robot.B), Tc=jnp.zeros_like(robot.Tc))
+    absg = jnp.abs(robot.G)
+    return robot._replace(B=robot.B / robot.G**2, Tc=robot.Tc / absg[..., None])
+
+
 def armature(robot: Robot) -> jax.Array:
     """Joint-side rotor inertia G^2 Jm, (n,)."""
     return robot.G**2 * robot.Jm
