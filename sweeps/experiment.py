@@ -1,6 +1,8 @@
 """The experiment's fixed parts, built once from `Settings` (spec `experiment.md` sections 2-5).
 
-The true robot (the plant), the controller's model (`dynamics.perturb` by ``model_scale``), the
+The true robot (the plant: RTB's Puma with the friction reading ``settings.friction``,
+`dynamics.with_friction`), the controller's model (`dynamics.perturb` by ``model_scale``, so the
+priors and CT carry the same reading with the same +10 % error on friction as on inertia), the
 slow and fast asterisk in joint space at 400 Hz, the learner's normalisation (from the slow task)
 and the PD gains. Shared by `sweeps.paper` and the sweeps (`sweeps.sweep`).
 """
@@ -28,7 +30,7 @@ class Experiment(NamedTuple):
     """Everything the closed loops of one experiment share."""
 
     settings: Settings
-    robot: Robot  #: the true robot (the plant).
+    robot: Robot  #: the true robot (the plant), with the settings' friction reading.
     model: Robot  #: the controller's model and the learner's prior.
     traj: dict[str, JointTrajectory]  #: stage -> one cycle of the joint trajectory.
     paths: dict[str, TaskPath]  #: stage -> one cycle of the task-space path.
@@ -47,7 +49,7 @@ class Experiment(NamedTuple):
 def experiment(settings: Settings | None = None) -> Experiment:
     """Build the `Experiment` of ``settings`` (default: `Settings()`)."""
     settings = Settings() if settings is None else settings
-    robot = dynamics.puma560()
+    robot = dynamics.with_friction(dynamics.puma560(), settings.friction)
     model = dynamics.perturb(robot, scale=settings.model_scale)
     traj, paths, refs, t_cycle = {}, {}, {}, {}
     for stage in STAGES:

@@ -120,6 +120,9 @@ def parse_args(argv=None):
                         "device count; bounds memory); default: one per device on a CPU, "
                         "8 per device on an accelerator")
     p.add_argument("--config", default=None, help="base settings JSON (sweeps.settings)")
+    p.add_argument("--friction", choices=("rtb", "eq9", "none"), default=None,
+                   help="friction reading of the robot, the priors and CT (sweeps.settings); "
+                        "overrides the --config file's (default there: rtb)")
     p.add_argument("--out", default=os.path.join("results", "sweep"))
     p.add_argument("--fresh", action="store_true", help="discard the results in --out")
     p.add_argument("--diverge-at", type=_positive_float, default=None,
@@ -202,7 +205,8 @@ def run(args) -> dict | None:
     from sweeps.sweep import UNITS, best_row, protocol_task, run_sweep, sweep_lock
 
     t0 = time.time()
-    settings = Settings.from_json(args.config).check(args.config)
+    overrides = {"friction": args.friction} if args.friction else None
+    settings = Settings.from_json(args.config, overrides).check(args.config)
     task = protocol_task(args.protocol, args.stage, kind=args.task, plant=args.plant,
                          mode=args.mode, diverge_at=args.diverge_at)
     try:

@@ -3,7 +3,9 @@
 Runs CT and the LWPR controllers (full, gravity and no prior; the full prior in the residual mode)
 on the slow then the fast asterisk, learning online at 400 Hz, and writes to ``--out``:
 ``table1.md/.csv/.json``, ``table2.*``, ``fig2_asterisk.png``, ``learning_curves_table{1,2}.png``,
-``rfs.png``, ``summary.json`` (settings, runtimes, all per-cycle RMS curves).
+``rfs.png``, ``summary.json`` (settings, runtimes, all per-cycle RMS curves, and ``shape``: for
+each claim of the paper whether it holds, ours and the paper's numbers, `sweeps.report.shape`).
+``--friction`` chooses the reading of the paper's friction (eq. 9), `sweeps.settings`.
 
 Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
 after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
@@ -31,6 +33,10 @@ def parse_args(argv=None):
     p.add_argument("--smoke", action="store_true",
                    help="a minimal protocol for tests (1 slow + 1 fast training cycle)")
     p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--friction", choices=("rtb", "eq9", "none"), default=None,
+                   help="reading of the paper's friction (eq. 9) for the robot, the priors and "
+                        "CT: rtb (RTB's rne, |G| Tc and G^2 B at the joint), eq9 (RTB's Tc and B "
+                        "as they stand), none; overrides the settings file (default there: rtb)")
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
     p.add_argument("--controllers", default="full,gravity,none,full-residual",
@@ -89,7 +95,8 @@ def prepare(args):
     """
     from sweeps.settings import Settings
 
-    settings = Settings.from_json(args.config).check(args.config)
+    overrides = {"friction": args.friction} if args.friction else None
+    settings = Settings.from_json(args.config, overrides).check(args.config)
     controller_names(args.controllers)
     check_out(args.out)
     return settings
@@ -120,7 +127,8 @@ def write_outputs(out: str, protocols, results: dict, summary: dict) -> list[str
         for r in rows:
             if r["status"] != "ok":
                 diverged.setdefault(r["controller"], f"{p.name}: {r['reason']}")
-    summary.update(tables=rows_all, diverged=diverged, diverge_at_deg=DIVERGE_DEG)
+    summary.update(tables=rows_all, diverged=diverged, diverge_at_deg=DIVERGE_DEG,
+                   shape=report.shape(rows_all))
     report.write_json(os.path.join(out, "summary.json"), summary)
     return mds
 
@@ -172,7 +180,8 @@ def run(args) -> dict:
 
     def summary(complete: bool) -> dict:
         return dict(
-            protocol=kind, plant=args.plant, settings=settings.to_dict(), complete=complete,
+            protocol=kind, plant=args.plant, friction=settings.friction,
+            settings=settings.to_dict(), complete=complete,
             controllers=[c.name for c in cfgs], done=list(timing),
             protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
                                     eval_cycles=p.eval_cycles()) for p in protocols},
@@ -260,7 +269,13 @@ def run(args) -> dict:
 
 
 def print_summary(summary: dict) -> None:
-    """The tables, the key ratios and the runtimes."""
+    """The tables, the key ratios, the shape of the paper (`sweeps.report.shape`) and the
+    runtimes."""
+    from sweeps.report import shape_lines
+
+    s = summary["settings"]
+    print(f"friction {s['friction']}, omega {s['omega']:g} rad/s, zeta {s['zeta']:g}, "
+          f"{summary['protocol']} protocol, {summary['plant']} plant")
     for md in summary["markdown"]:
         print(md)
     for tname, rows in summary["tables"].items():
@@ -269,6 +284,9 @@ def print_summary(summary: dict) -> None:
             if ct and r["controller"] != "ct" and r["trajectory"] == "slow" and r["cycle"] > 0:
                 print(f"{tname}: {r['controller']:<22} {r['row']}: {r['avg']:.3f} deg, "
                       f"{r['avg'] / ct:.2f} of CT ({ct:.3f} deg)")
+    print("Shape of the paper (sweeps.report.shape):")
+    for line in shape_lines(summary["shape"]):
+        print("  " + line)
     for name, t in summary["timing"].items():
         print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
               f"{t['sim_s']:7.1f} sim-s  {t['realtime']:5.2f}x real time")

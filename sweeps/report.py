@@ -240,3 +240,132 @@ def fig_rfs(path: str, rfs: dict[str, np.ndarray], dt: float, t_switch: dict[str
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- the shape
+
+CLOSE_RATIO = 1.5
+"""[ours] "close": the full prior's fast error after training is at most this multiple of its
+slow error after training (paper: 0.68 / 0.60 = 1.13)."""
+MUCH_WORSE_RATIO = 1.5
+"""[ours] "much worse": the gravity prior's first fast cycle is at least this multiple of the full
+prior's (paper: 2.60 / 0.79 = 3.3; and the gravity prior's first slow cycle, 2.25 / 1.24 = 1.8)."""
+
+
+def _paper_avg(table: str, row: str) -> float:
+    """The paper's average of a row as printed, except where it is not its joints' mean (Table
+    2's "Slow, 150 s" prints 0.91, its joints' mean is 0.60): then the mean."""
+    vals = PAPER[table][row]
+    mean = float(np.mean(vals[:-1]))
+    return mean if abs(vals[-1] - mean) > 0.05 else float(vals[-1])
+
+
+def _paper_row(table: str, traj: str, trained: bool) -> str:
+    names = [k for k in PAPER[table] if k.lower().startswith(traj)]
+    return names[1] if trained else names[0]
+
+
+def _ours(tables: dict, table: str, controller: str, traj: str, trained: bool) -> float | None:
+    """The average of a controller's row (None if it is not in the table)."""
+    for r in tables.get(table, []):
+        if r["controller"] != controller or r["trajectory"] != traj:
+            continue
+        if controller == "ct" or (r["cycle"] > 0) == trained:
+            return float(r["avg"])
+    return None
+
+
+def shape(tables: dict) -> dict[str, dict[str, Any]]:
+    """Whether each claim of the paper holds for our tables (spec `experiment.md` section 6).
+
+    Args:
+      tables: table name (``table1``, ``table2``) -> rows of `table_rows` (the ``tables`` of
+        ``summary.json``). A row is found by controller, trajectory and whether its cycle is
+        the first (``initial``) or a later one (``trained``).
+
+    Returns:
+      claim -> ``{"claim": text, "holds": bool or None, "ours": {...}, "paper": {...}}`` (deg or
+      ratios). Table 1 is the full prior's protocol, Table 2 the gravity prior's; a comparison of
+      the two priors at one training time uses the table in which both had it. ``holds`` is None
+      when one of our numbers is non-finite (a diverged controller); claims whose controllers are
+      not in the tables are left out.
+    """
+    t1, t2, full, grav = "table1", "table2", "lwpr-full", "lwpr-gravity"
+
+    def paper(table, traj, trained):
+        return _paper_avg(table, _paper_row(table, traj, trained))
+
+    claims: dict[str, dict[str, Any]] = {}
+
+    def claim(key, text, ours, paper_vals, test):
+        if any(v is None for v in ours.values()):
+            return
+        ok = all(np.isfinite(v) for v in ours.values())
+        claims[key] = dict(claim=text, holds=bool(test(ours)) if ok else None, ours=ours,
+                           paper=paper_vals)
+
+    def learns(ctrl, table, traj):
+        return ({"initial": _ours(tables, table, ctrl, traj, False),
+                 "trained": _ours(tables, table, ctrl, traj, True)},
+                {"initial": paper(table, traj, False), "trained": paper(table, traj, True)})
+
+    def lower(d):
+        return d["trained"] < d["initial"]
+
+    for ctrl, table, name in ((full, t1, "full"), (grav, t2, "gravity")):
+        for traj in ("slow", "fast"):
+            claim(f"{name}_learns_{traj}", f"{name} prior: learning lowers the {traj} error "
+                  f"({table})", *learns(ctrl, table, traj), lower)
+    for traj, table in (("slow", t1), ("fast", t1)):
+        claim(f"gravity_starts_worse_{traj}",
+              f"the gravity prior starts worse than the full prior on {traj} ({table})",
+              {"full": _ours(tables, table, full, traj, False),
+               "gravity": _ours(tables, table, grav, traj, False)},
+              {"full": paper(t1, traj, False), "gravity": paper(t2, traj, False)},
+              lambda d: d["gravity"] > d["full"])
+    claim("gravity_needs_longer",
+          "the gravity prior needs longer: after the full prior's slow training (table1) it "
+          "is still worse",
+          {"full": _ours(tables, t1, full, "slow", True),
+           "gravity": _ours(tables, t1, grav, "slow", True),
+           "gravity_table2": _ours(tables, t2, grav, "slow", True)},
+          {"full": paper(t1, "slow", True), "gravity_table2": paper(t2, "slow", True)},
+          lambda d: d["gravity"] > d["full"])
+    f_slow, ct = _ours(tables, t1, full, "slow", True), _ours(tables, t1, "ct", "slow", False)
+    p_ct = _paper_avg(t1, "CT Controller")
+    claim("full_beats_ct_slow",
+          "after slow training the full prior beats CT on slow (ratio < 1; table1)",
+          {"full": f_slow, "ct": ct,
+           "ratio": None if None in (f_slow, ct) else f_slow / ct},
+          {"full": paper(t1, "slow", True), "ct": p_ct, "ratio": paper(t1, "slow", True) / p_ct},
+          lambda d: d["ratio"] < 1.0)
+    f_fast = _ours(tables, t1, full, "fast", True)
+    claim("full_fast_close_to_slow",
+          f"after fast training the full prior is close to its slow level (ratio <= "
+          f"{CLOSE_RATIO:g}; table1)",
+          {"fast": f_fast, "slow": f_slow,
+           "ratio": None if None in (f_fast, f_slow) else f_fast / f_slow},
+          {"fast": paper(t1, "fast", True), "slow": paper(t1, "slow", True),
+           "ratio": paper(t1, "fast", True) / paper(t1, "slow", True)},
+          lambda d: d["ratio"] <= CLOSE_RATIO)
+    g0, f0 = _ours(tables, t2, grav, "fast", False), _ours(tables, t1, full, "fast", False)
+    claim("gravity_much_worse_fast",
+          f"on fast the gravity prior is much worse than the full prior (first fast cycle, "
+          f"gravity's table2 / full's table1 >= {MUCH_WORSE_RATIO:g})",
+          {"gravity": g0, "full": f0, "ratio": None if None in (g0, f0) else g0 / f0},
+          {"gravity": paper(t2, "fast", False), "full": paper(t1, "fast", False),
+           "ratio": paper(t2, "fast", False) / paper(t1, "fast", False)},
+          lambda d: d["ratio"] >= MUCH_WORSE_RATIO)
+    return claims
+
+
+def shape_lines(claims: dict[str, dict[str, Any]]) -> list[str]:
+    """The verdicts of `shape` as text, one line per claim."""
+
+    def fmt(d):
+        return ", ".join(f"{k} {v:.3f}" if v is not None and np.isfinite(v) else f"{k} -"
+                         for k, v in d.items())
+
+    word = {True: "holds", False: "FAILS", None: "n/a  "}
+    return [f"{word[c['holds']]}  {c['claim']}: ours {fmt(c['ours'])}; paper {fmt(c['paper'])}"
+            for c in claims.values()]

@@ -39,6 +39,14 @@ class InputError(ValueError):
     words before any work; the command lines print it and exit with status 2."""
 
 
+FRICTION_READINGS = ("rtb", "eq9", "none")
+"""Readings of the paper's friction, `Settings.friction` (= `dynamics.FRICTION_READINGS`)."""
+
+OMEGA_DEFAULTS: dict[str, float] = {"rtb": 5.0, "eq9": 3.5, "none": 3.5}
+"""The PD natural frequency (rad/s, zeta = 1) per friction reading when the settings do not set
+omega: the value of `sweeps.calibrate`'s search at which CT with the +10 % model gives about the
+paper's 0.98 deg average RMS on one slow cycle (brax plant; table in docs/paper_notes.md)."""
+
 LEARNER_DTYPES = ("float64", "float32")
 """Float dtypes of the learner (`Settings.dtype`); the dynamics, plant and controller stay float64."""
 
@@ -57,19 +65,26 @@ class Settings:
     """Overridable numbers of the experiment (defaults are ours; module docstring).
 
     Attributes:
-      omega, zeta: PD natural frequency (rad/s) and damping ratio (`sweeps.control`).
+      omega, zeta: PD natural frequency (rad/s) and damping ratio (`sweeps.control`); omega
+        None (the default) is the friction reading's calibrated value, `OMEGA_DEFAULTS`
+        (resolved at construction: ``dataclasses.replace(s, friction=...)`` keeps the old
+        omega, ``Settings.from_dict({**d, "friction": ...})`` takes the new default).
       kappa: pseudo-count of the prior's Taylor model in a new RF.
       capacity: RF slots per output.
       active_size: RFs visited per update/prediction (top-k of the activations).
       max_reg: PLS directions per RF.
       lwpr: LWPR hyperparameters by the reference's names (`jlwpr.init`), without norm_in/out.
       model_scale: the controller's model is `dynamics.perturb(robot, scale=model_scale)`.
+      friction: the reading of the paper's friction (eq. 9) for the true robot, and so for the
+        model, the priors and CT (`FRICTION_READINGS`, `dynamics.with_friction`): ``rtb``
+        (RTB's ``rne``, joint side |G| Tc and G^2 B; the default), ``eq9`` (RTB's Tc and B as
+        they stand) or ``none``.
       dtype: float dtype of the learner's state and hyperparameters (`LEARNER_DTYPES`). Its
         inputs and outputs are cast at the learner's boundary; the prior's Taylor models come
         from the float64 model and are stored in this dtype.
     """
 
-    omega: float = 5.0
+    omega: float | None = None
     zeta: float = 1.0
     kappa: float = 1.0
     capacity: int = 400
@@ -78,13 +93,20 @@ class Settings:
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
     model_scale: float = 1.1
     dtype: str = "float64"
+    friction: str = "rtb"
 
     def __post_init__(self):
-        """Types and ranges of every field, without JAX (`check` adds the LWPR ranges).
+        """Types and ranges of every field, without JAX (`check` adds the LWPR ranges); an
+        omega of None becomes the friction reading's calibrated default (`OMEGA_DEFAULTS`).
 
         Raises:
           InputError: naming the field, what it must be and what it got.
         """
+        if not isinstance(self.friction, str) or self.friction not in FRICTION_READINGS:
+            raise InputError(f"friction must be one of {FRICTION_READINGS}, got "
+                             f"{_shown(self.friction)}")
+        if self.omega is None:
+            object.__setattr__(self, "omega", OMEGA_DEFAULTS[self.friction])
         for name in ("omega", "zeta", "kappa", "model_scale"):
             _positive(name, getattr(self, name))
         for name, lo in (("capacity", 2), ("active_size", 2), ("max_reg", 1)):
@@ -149,25 +171,30 @@ class Settings:
         return cls(lwpr={**LWPR_DEFAULTS, **lw}, **d)
 
     @classmethod
-    def from_json(cls, path: str | None) -> Settings:
-        """Read a JSON file of overrides (None: the defaults).
+    def from_json(cls, path: str | None, overrides: dict | None = None) -> Settings:
+        """Read a JSON file of overrides (None: the defaults), then apply ``overrides`` (e.g. a
+        command line's ``--friction``) over the file's values, before the defaults that depend
+        on them (omega) are resolved.
 
         Raises:
           InputError: naming the file, if it cannot be read or parsed or holds a bad setting.
         """
-        if path is None:
-            return cls()
-        try:
-            with open(path) as f:
-                d = json.load(f)
-        except OSError as err:
-            raise InputError(f"cannot read the settings file {path}: {err.strerror}") from None
-        except json.JSONDecodeError as err:
-            raise InputError(f"{path} is not valid JSON: {err}") from None
+        d = {}
+        if path is not None:
+            try:
+                with open(path) as f:
+                    d = json.load(f)
+            except OSError as err:
+                raise InputError(f"cannot read the settings file {path}: {err.strerror}"
+                                 ) from None
+            except json.JSONDecodeError as err:
+                raise InputError(f"{path} is not valid JSON: {err}") from None
+        if overrides and isinstance(d, dict):
+            d = {**d, **overrides}
         try:
             return cls.from_dict(d)
         except InputError as err:
-            raise InputError(f"{path}: {err}") from None
+            raise InputError(f"{path}: {err}" if path is not None else str(err)) from None
 
     def to_dict(self) -> dict:
         """JSON-serialisable fields."""
