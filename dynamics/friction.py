@@ -1,4 +1,10 @@
-"""Joint friction: viscous plus asymmetric Coulomb, joint side (spec `puma560.md` section 1)."""
+"""Joint friction: viscous plus asymmetric Coulomb, joint side (spec `puma560.md` section 1).
+
+The constants are the robot's motor-side B and Tc seen through the gears (RTB's ``rne``); the
+other readings of the paper's eq. 9 (RTB's B and Tc taken as joint-side constants, or no
+friction) are robots of `dynamics.with_friction`, so this function, the plants and the priors
+need no switch of their own.
+"""
 
 from __future__ import annotations
 

@@ -3,6 +3,7 @@
 These are the "known dynamics" of the paper (spec `experiment.md` section 3): pure JAX functions
 x -> tau, (3n,) -> (n,), that the learner differentiates with `jax.jacfwd`/`jax.jacrev` to
 initialise its receptive fields from the first-order Taylor expansion (paper eq. 8).
+Their friction is the robot's (its reading of eq. 9: `dynamics.with_friction`).
 """
 
 from __future__ import annotations
