@@ -273,9 +273,10 @@ def print_summary(summary: dict) -> None:
     runtimes."""
     from sweeps.report import shape_lines
 
-    s = summary["settings"]
-    print(f"friction {s['friction']}, omega {s['omega']:g} rad/s, zeta {s['zeta']:g}, "
-          f"{summary['protocol']} protocol, {summary['plant']} plant")
+    s = summary.get("settings")
+    if s:
+        print(f"friction {s['friction']}, omega {s['omega']:g} rad/s, zeta {s['zeta']:g}, "
+              f"{summary.get('protocol')} protocol, {summary.get('plant')} plant")
     for md in summary["markdown"]:
         print(md)
     for tname, rows in summary["tables"].items():
@@ -285,7 +286,7 @@ def print_summary(summary: dict) -> None:
                 print(f"{tname}: {r['controller']:<22} {r['row']}: {r['avg']:.3f} deg, "
                       f"{r['avg'] / ct:.2f} of CT ({ct:.3f} deg)")
     print("Shape of the paper (sweeps.report.shape):")
-    for line in shape_lines(summary["shape"]):
+    for line in shape_lines(summary.get("shape", {})):
         print("  " + line)
     for name, t in summary["timing"].items():
         print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
