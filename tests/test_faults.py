@@ -322,9 +322,11 @@ def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
         meta = json.loads(str(f["__meta__"]))
         arrays = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
     names = [n for n, k in meta["fields"] for _ in range(k)]
-    old = [a for a, n in zip(arrays, names, strict=True) if n != newest]
+    # format 2 had no n_capped, n_rejected, search (trailing fields, read by position)
+    gone = ("n_capped", "n_rejected", "search") if version == 2 else (newest,)
+    old = [a for a, n in zip(arrays, names, strict=True) if n not in gone]
     meta = dict(meta, format_version=version, n_leaves=len(old))
-    meta["fields"] = [f for f in meta["fields"] if f[0] != newest]
+    meta["fields"] = [f for f in meta["fields"] if f[0] not in gone]
     if version == 2:
         del meta["fields"]
     v = tmp_path / "old.npz"
@@ -332,6 +334,10 @@ def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
              **{f"leaf_{i:04d}": a for i, a in enumerate(old)})
     r = jlwpr.load(v)
     assert not np.any(np.asarray(getattr(r, newest)))
+    if version == 2:  # the search cache starts empty; the other new counters at zero
+        assert not bool(r.search.valid) and np.all(np.asarray(r.search.idx) == -1)
+        r = r._replace(search=s.search)
+        s = s._replace(n_capped=np.zeros_like(s.n_capped))
     assert_only(r, s, **{newest: np.asarray(getattr(s, newest))})
 
 

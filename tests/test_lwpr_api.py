@@ -90,21 +90,22 @@ def test_determinism(stream):
 
 
 def _same_sizes(a, b):
-    """``a`` and ``b`` resized to the larger of each of their sizes (leaves comparable)."""
+    """``a`` and ``b`` resized to the larger of each of their sizes, without their search
+    caches (derived): leaves comparable."""
     sizes = {k: max(getattr(a.config, k), getattr(b.config, k))
              for k in ("capacity", "max_reg", "active_size")}
-    return jlwpr.resize(a, **sizes), jlwpr.resize(b, **sizes)
+    return (jlwpr.resize(s, **sizes)._replace(search=None) for s in (a, b))
 
 
 def test_update_equals_fit(stream):
     X, Y = stream
     s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
     a, _ = jlwpr.fit(s, X[:300], Y[:300])
-    b = jlwpr.at_limits(s)  # `update` does not grow: it runs at the limits that `fit` grows to
-    a, b = _same_sizes(a, b)
+    b = s
     for x, y in zip(X[:300], Y[:300], strict=True):
-        b, _ = jlwpr.update(b, x, y[None])
+        b, _ = jlwpr.update(b, x, y[None])  # grows step by step, as fit between chunks
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
+    a, b = _same_sizes(a, b)
     for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-9, atol=1e-12)
 

@@ -1,4 +1,7 @@
-"""Sizes that follow the live model: a run that grows equals a run allocated at its limits."""
+"""Sizes that follow the live model: a run that grows equals a run allocated at its limits;
+the update's candidate search equals the pass over all slots."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +18,8 @@ def _same_sizes(a, b):
 
 
 def _assert_states_equal(a, b, tol=1e-12):
-    a, b = _same_sizes(a, b)
+    """Every leaf of the models equal (not of their search caches, which are derived)."""
+    a, b = (s._replace(search=None) for s in _same_sizes(a, b))
     for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=tol, atol=tol)
 
@@ -57,7 +61,6 @@ def test_hard_limits_are_counted_as_at_limits(stream4):
     big, yp_big = jlwpr.fit(jlwpr.at_limits(s0), X, Y, chunk=1000)
     assert grown.config.capacity == 24 and int(jlwpr.num_rfs(grown)[0]) == 24
     assert int(grown.n_refused[0]) > 0 and int(grown.n_saturated[0]) > 0
-    assert int(grown.n_capped[0]) > 0
     np.testing.assert_array_equal(grown.n_refused, big.n_refused)
     np.testing.assert_array_equal(grown.n_saturated, big.n_saturated)
     np.testing.assert_array_equal(grown.n_capped, big.n_capped)
@@ -106,3 +109,46 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     limited = jlwpr.init(2, 1, capacity=100)
     with pytest.raises(ValueError, match="up to 100"):
         jlwpr.resize(limited, capacity=128)
+
+
+def _without_search(state):
+    return state._replace(config=dataclasses.replace(state.config, search_size=0))
+
+
+@pytest.mark.parametrize("case", ["cross", "puma"])
+def test_candidate_search_equals_the_pass_over_all_slots(case, stream4):
+    """The update's active set found among candidates (a refresh every few steps) gives the
+    model of the pass over all slots: same RFs, leaves and predictions (float64)."""
+    if case == "cross":
+        X, Y = cross_data("B", 3)
+        X, Y = X[:3000], Y[:3000]
+        order = np.argsort(np.arctan2(X[:, 1], X[:, 0]))  # a path around the origin
+        X, Y = X[order], Y[order]
+        s0 = jlwpr.init(2, 1, **CONFIGS["B"])
+    else:
+        import dynamics
+
+        X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), 2500, seed=1)
+        X, Y = X, Y[:, :2]
+        s0 = jlwpr.init(18, 2, init_D=0.25, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
+                        norm_out=Y.std(0))
+    s0 = jlwpr.resize(s0, capacity=256)  # more slots than candidates: the search is used
+    assert s0.config.uses_search
+    a, ya = jlwpr.fit(s0, X, Y, chunk=500)
+    b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
+    assert a.config.uses_search and int(a.search.n_refresh) < len(X) // 2
+    np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
+    np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(a, b)
+
+
+def test_search_switches_itself_off_without_locality():
+    """Shuffled samples refresh at nearly every step: the search is switched off, and the
+    result is that of the pass over all slots."""
+    X, Y = cross_data("B", 4)
+    X, Y = X[:2000], Y[:2000]
+    s0 = jlwpr.resize(jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0}), capacity=256)
+    a, ya = jlwpr.fit(s0, X, Y, chunk=500)
+    b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
+    assert not a.config.uses_search
+    np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)

@@ -28,7 +28,10 @@ def model(n_out=4):
 
 
 def assert_same(a, b):
+    """Same config and model leaves (the search caches are derived: split and merge reset
+    them)."""
     assert a.config == b.config
+    a, b = a._replace(search=None), b._replace(search=None)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -53,7 +56,10 @@ def test_groups_learn_what_the_whole_model_learns():
     np.testing.assert_array_equal(jlwpr.num_rfs(merged), jlwpr.num_rfs(whole))
     np.testing.assert_allclose(jnp.moveaxis(Ypg, 0, 1).reshape(Y.shape), Yp, rtol=1e-12,
                                atol=1e-12)
-    np.testing.assert_allclose(merged.store.f, whole.store.f, rtol=1e-12, atol=1e-12)
+    sizes = {k: max(getattr(merged.config, k), getattr(whole.config, k))
+             for k in ("capacity", "max_reg", "active_size")}  # vmapped: at the limits
+    np.testing.assert_allclose(jlwpr.resize(merged, **sizes).store.f,
+                               jlwpr.resize(whole, **sizes).store.f, rtol=1e-12, atol=1e-12)
     q = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (50, 3)))
     np.testing.assert_allclose(jlwpr.predict(merged, q), jlwpr.predict(whole, q), rtol=1e-12,
                                atol=1e-12)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .state import LWPRState, fields, layout
+from .state import LWPRState, empty_search, fields, layout
 
 FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
 DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.
@@ -57,6 +57,8 @@ def resize(
         old = getattr(cfg, name)
         if not old <= new[name] <= lim:
             raise ValueError(f"{name} can grow from {old} up to {lim}, got {new[name]}")
+    if cfg.search_size:
+        new["search_size"] = max(cfg.search_size, new["active_size"])
     ncfg = dataclasses.replace(cfg, **new)
     store = state.store
     if ncfg.max_reg != cfg.max_reg:
@@ -87,7 +89,13 @@ def resize(
             return a.reshape(a.shape[:-3] + (O * ncfg.capacity, a.shape[-1]))
 
         store = jax.tree_util.tree_map(grow_k, store)
-    return state._replace(store=store, config=ncfg)
+    state = state._replace(
+        store=store, config=dataclasses.replace(ncfg, search_size=cfg.search_size)
+    )
+    # slot indices stay valid when slots are appended; a new candidate count starts afresh
+    if ncfg.search_size == cfg.search_size:
+        return state
+    return _with_search_size(state, ncfg.search_size)
 
 
 def at_limits(state: LWPRState) -> LWPRState:
@@ -155,8 +163,36 @@ def run_growing(
         out_carry, out = run(carry)
         sizes = next_sizes(get(carry).config, before, counters(get(out_carry)))
         if not sizes:
-            return out_carry, out
+            return put(out_carry, tune_search(get(carry), get(out_carry))), out
         carry = put(carry, resize(get(carry), **sizes))
+
+
+def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
+    """``after`` with its update's search sized to the chunk it ran (no result changes):
+
+    - steps that had to read all slots (more near RFs than candidates) double the candidates;
+    - where more than half the steps refreshed (a stream without locality, e.g. shuffled
+      rows), the search costs more than it saves and is switched off.
+    """
+    cfg = after.config
+    if not cfg.uses_search:
+        return after
+    steps = int(np.sum(after.n_data) - np.sum(before.n_data))
+    refreshes = int(np.sum(after.search.n_refresh) - np.sum(before.search.n_refresh))
+    full = int(np.sum(after.search.n_full) - np.sum(before.search.n_full))
+    if steps > 64 and refreshes > steps // 2:
+        return _with_search_size(after, 0)
+    if full:
+        return _with_search_size(after, min(2 * cfg.search_size, cfg.capacity))
+    return after
+
+
+def _with_search_size(state: LWPRState, size: int) -> LWPRState:
+    cfg = dataclasses.replace(state.config, search_size=size)
+    lead = jnp.shape(state.n_data)
+    search = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, lead + a.shape),
+                                    empty_search(cfg, state.params.w_gen.dtype))
+    return state._replace(search=search, config=cfg)
 
 
 def is_traced(*trees: Any) -> bool:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .params import make_config
-from .state import LWPRState, empty_store, init
+from .state import LWPRState, empty_search, empty_store, init
 
 FORMAT_VERSION = 3
 _LIN_LEAF = 4  #: index of ``store.lin`` among the leaves (format 1 files lack it)
@@ -145,7 +145,8 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
     # the counters' shapes from `init`, the store's from the saved config
     template = init(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only,
                     metric_optimizer=metric_optimizer, dtype=dtype)
-    template = template._replace(store=empty_store(cfg, template.params, dtype), config=cfg)
+    template = template._replace(store=empty_store(cfg, template.params, dtype),
+                                 search=empty_search(cfg, dtype), config=cfg)
     parts = _by_field(meta, leaves, template)
     out = []
     for name in template._fields:
@@ -154,9 +155,10 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
             continue
         t_leaves, t_def = jax.tree_util.tree_flatten(getattr(template, name))
         got = parts.get(name)
-        if got is None:  # a counter this file predates: zero, with the file's batch axes
+        if got is None:  # a field this file predates: a zero counter or an empty search
             batch = parts["n_data"][0].shape
-            got = [np.zeros(batch + np.shape(t), np.asarray(t).dtype) for t in t_leaves]
+            fill = np.asarray if name == "search" else np.zeros_like
+            got = [np.broadcast_to(fill(t), batch + np.shape(t)) for t in t_leaves]
         if len(got) != len(t_leaves):
             raise ValueError(f"file does not match the model structure (field {name})")
         for t, a in zip(t_leaves, got, strict=True):
@@ -176,7 +178,8 @@ def _by_field(meta: dict, leaves: list[np.ndarray], template: LWPRState) -> dict
     if fields is None:
         fields, left = [], len(leaves)
         for name, n in _field_leaves(template):
-            if name != "config" and left > 0:
+            # the search cache is newer than format 2, and derived: it starts invalid
+            if name not in ("config", "search") and left > 0:
                 fields.append((name, n))
                 left -= n
         if left != 0:

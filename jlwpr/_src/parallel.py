@@ -28,10 +28,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import grow
 from .params import check_input_array
-from .state import LWPRState
+from .state import LWPRState, empty_search
 from .update import _check_xy, _fit_chunk, fit
 
-_WHOLE = ("store", "params", "n_data", "n_skipped", "config")  #: not per-output counters
+_WHOLE = ("store", "params", "n_data", "n_skipped", "search", "config")  #: not per-output counters
 
 
 def _per_output(state: LWPRState) -> tuple[str, ...]:
@@ -68,12 +68,14 @@ def split_outputs(state: LWPRState, groups: int) -> LWPRState:
     params = jax.tree_util.tree_map(stack, state.params)
     params = params._replace(norm_out=state.params.norm_out.reshape(groups, per))
     counters = {k: getattr(state, k).reshape(groups, per) for k in _per_output(state)}
+    cfg = dataclasses.replace(state.config, n_out=per)
     return state._replace(
         store=store,
         params=params,
         n_data=stack(state.n_data),
         n_skipped=stack(state.n_skipped),
-        config=dataclasses.replace(state.config, n_out=per),
+        search=jax.tree_util.tree_map(stack, empty_search(cfg, state.params.w_gen.dtype)),
+        config=cfg,
         **counters,
     )
 
@@ -87,12 +89,14 @@ def merge_outputs(stacked: LWPRState) -> LWPRState:
     params = jax.tree_util.tree_map(lambda a: a[0], stacked.params)
     params = params._replace(norm_out=stacked.params.norm_out.reshape(-1))
     counters = {k: getattr(stacked, k).reshape(-1) for k in _per_output(stacked)}
+    cfg = dataclasses.replace(stacked.config, n_out=stacked.config.n_out * groups)
     return stacked._replace(
         store=store,
         params=params,
         n_data=jnp.min(stacked.n_data),
         n_skipped=jnp.max(stacked.n_skipped),
-        config=dataclasses.replace(stacked.config, n_out=stacked.config.n_out * groups),
+        search=empty_search(cfg, params.w_gen.dtype),
+        config=cfg,
         **counters,
     )
 

@@ -41,6 +41,9 @@ class LWPRConfig:
       capacity_limit: the most RF slots per output the model may grow to (None: no limit).
       reg_limit: the most PLS directions an RF may have (≤ N; the reference's R_max = N).
       active_limit: the largest active set the model may grow to (None: the capacity).
+      search_size: candidates per output of the update's search for its active set (0: every
+        update reads all slots; ``jlwpr._src.search``). The search is used where the capacity
+        exceeds it.
 
     ``capacity``, ``max_reg`` and ``active_size`` are the allocated shapes; the three limits
     are the ceilings they may grow to between compiled chunks (`jlwpr.resize`,
@@ -64,6 +67,7 @@ class LWPRConfig:
     capacity_limit: int | None = None
     reg_limit: int = 0
     active_limit: int | None = None
+    search_size: int = 0
 
     @property
     def lin_size(self) -> int:
@@ -74,6 +78,11 @@ class LWPRConfig:
     def top_k(self) -> int:
         """The static active-set size actually used: min(active_size, capacity)."""
         return min(self.active_size, self.capacity)
+
+    @property
+    def uses_search(self) -> bool:
+        """Whether updates find their active set among candidates (`jlwpr._src.search`)."""
+        return 0 < self.search_size < self.capacity
 
     @property
     def max_directions(self) -> int:
@@ -369,6 +378,7 @@ def make_config(
     capacity_limit: int | None = None,
     reg_limit: int | None = None,
     active_limit: int | None = None,
+    search_size: int = 0,
 ) -> LWPRConfig:
     """Validate the static switches, shapes and limits and return an :class:`LWPRConfig`.
 
@@ -407,6 +417,9 @@ def make_config(
                             ("active_size", active_size, active_limit)):
         if lim is not None and size > lim:
             raise ValueError(f"{name} = {size} exceeds its limit {lim}")
+    search_size = _int("search_size", search_size, 0)
+    if 0 < search_size < min(active_size, capacity):
+        raise ValueError(f"search_size = {search_size} must be 0 or at least the active set")
     return LWPRConfig(
         n_in=n_in,
         n_out=n_out,
@@ -423,4 +436,5 @@ def make_config(
         capacity_limit=capacity_limit,
         reg_limit=reg_limit,
         active_limit=active_limit,
+        search_size=search_size,
     )

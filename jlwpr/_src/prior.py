@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import add_prune, grow, kernels
+from . import search as search_lib
 from .params import check_input_array
 from .predict import _predict_one, predict_store, slot_sums, weighted_mean
 from .state import LWPRState, store_distances
@@ -118,7 +119,8 @@ def _create(state, x, xn, qmin, prior, kappa, jacobian, allow):
     store, written, refused = add_prune.write_new(cfg, state.store, active, rfs, do)
     slot, _ = kernels.first_free(active)
     new = written[:, None] & (jnp.arange(cfg.capacity, dtype=jnp.int32)[None, :] == slot[:, None])
-    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32))
+    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
+                           search=search_lib.invalidate(state.search))
     state = add_prune.count_rejected(state, do, written, refused)
     return state, new, b
 

@@ -167,6 +167,26 @@ def put_rows(store: Any, idx: jax.Array, rows: Any, *, drop: bool = False) -> An
     )
 
 
+class Search(NamedTuple):
+    """Candidate slots of the last refresh (`jlwpr._src.search`): exact within ``rho`` of
+    ``x_ref`` while ``valid``."""
+
+    idx: jax.Array  #: (n_out, C) int32 candidate slots of each output (-1: none).
+    x_ref: jax.Array  #: (N,) normalised input of the last refresh.
+    rho: jax.Array  #: () radius (Euclidean, normalised input) of exactness.
+    valid: jax.Array  #: () bool, the candidates follow the store.
+    n_refresh: jax.Array  #: () int32, refreshes (passes over all slots) so far.
+    n_full: jax.Array  #: () int32, steps that read all slots (too many RFs near x̂).
+
+
+def empty_search(cfg: LWPRConfig, dtype: Any) -> Search:
+    """A search cache to be refreshed at its first use."""
+    zi = jnp.zeros((), jnp.int32)
+    return Search(idx=jnp.full((cfg.n_out, cfg.search_size), -1, jnp.int32),
+                  x_ref=jnp.zeros((cfg.n_in,), dtype), rho=jnp.zeros((), dtype),
+                  valid=jnp.zeros((), bool), n_refresh=zi, n_full=zi)
+
+
 class LWPRState(NamedTuple):
     """A whole LWPR model: RFs, hyperparameters, counters and the static config.
 
@@ -188,6 +208,7 @@ class LWPRState(NamedTuple):
     n_capped: jax.Array  #: (n_out,) int32, updates in which an RF needed a PLS direction
     #: beyond ``max_reg``.
     n_rejected: jax.Array  #: (n_out,) int32, new RFs rejected because their model was not finite.
+    search: Search  #: candidate slots of the update's active-set search.
     config: LWPRConfig  #: static shapes and switches.
 
     @property
@@ -210,7 +231,8 @@ class LWPRState(NamedTuple):
         return self._replace(
             store=jax.tree_util.tree_map(
                 lambda a: a.reshape(a.shape[:-3] + (a.shape[-3] * a.shape[-2], a.shape[-1])), st
-            )
+            ),
+            search=self.search._replace(valid=jnp.zeros_like(self.search.valid)),
         )
 
 
@@ -262,6 +284,7 @@ def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFStore:
 
 INITIAL_CAPACITY = 64  #: RF slots per output allocated by `init` (below a smaller limit).
 INITIAL_ACTIVE = 8  #: active-set size allocated by `init`.
+INITIAL_SEARCH = 32  #: candidates per output of the update's search (`jlwpr._src.search`).
 
 
 def init(
@@ -339,6 +362,7 @@ def init(
         capacity=K,
         max_reg=min(2, cfg.max_directions),
         active_size=min(INITIAL_ACTIVE, K, cfg.active_limit or K),
+        search_size=INITIAL_SEARCH,
     )
     if params is None:
         params = make_params(n_in, n_out, diag_only=diag_only, dtype=dtype, **hyper)
@@ -361,6 +385,7 @@ def init(
         n_saturated=zo,
         n_capped=zo,
         n_rejected=zo,
+        search=empty_search(cfg, dt),
         config=cfg,
     )
 

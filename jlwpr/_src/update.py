@@ -9,9 +9,19 @@ import jax
 import jax.numpy as jnp
 
 from . import add_prune, grow, kernels
+from . import search as search_lib
 from .params import LWPRConfig, LWPRParams, check_input_array
 from .regression import update_rf
-from .state import LWPRState, RFStore, fields, layout, put_rows, store_distances, take_rows
+from .state import (
+    LWPRState,
+    RFStore,
+    Search,
+    fields,
+    layout,
+    put_rows,
+    store_distances,
+    take_rows,
+)
 
 
 class Flags(NamedTuple):
@@ -32,7 +42,8 @@ def update_store(
     ok: jax.Array,
     q: jax.Array | None = None,
     add: bool = True,
-) -> tuple[RFStore, jax.Array, jax.Array, jax.Array, jax.Array]:
+    search: Search | None = None,
+) -> tuple[RFStore, jax.Array, Flags, Search | None]:
     """All outputs' step ``lwpr_aux_update_one`` on the packed RF store (spec §3.1–§3.4).
 
     Per output: activations of all K_max slots (O(K·N) with a diagonal metric), then a static
@@ -50,24 +61,46 @@ def update_store(
       add: apply the reference's creation rule (static; False when the caller creates RFs
         itself, as the prior learner does: a sample that would create one still prunes
         nothing, and a refusal is the caller's to count).
+      search: the candidate cache (`jlwpr._src.search`); without ``q``, the active set is
+        found among the candidates (exactly) instead of over all slots.
 
     Returns:
-      (store', ŷ_p, flags): the new store, the (n_out,) a-posteriori predictions (normalised)
-      and the (n_out,) :class:`Flags` for the counters.
+      (store', ŷ_p, flags, search'): the new store, the (n_out,) a-posteriori predictions
+      (normalised), the (n_out,) :class:`Flags` for the counters and the cache (None if none
+      was given).
     """
     lay = layout(cfg)
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
     view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, a.shape[-1]), store))
-    # select on the distances (w is decreasing in q): the exponentials are needed only for the
-    # active set
-    if q is None:
-        q = store_distances(cfg, store, x)
-    score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
-    idx, n_above = kernels.select_active(score, A, -kernels.q_threshold(0.001, cfg.kernel))
     base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
-    g = (idx + base).reshape(-1)
+    thr = -kernels.q_threshold(0.001, cfg.kernel)
+
+    def select(q: jax.Array, slots: jax.Array | None = None):
+        # on the distances (w is decreasing in q): the exponentials only for the active set
+        score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
+        pos, n_above = kernels.select_active(score, A, thr)
+        qs = jnp.take_along_axis(q, pos, 1)
+        return (pos if slots is None else jnp.take_along_axis(slots, pos, 1)), qs, n_above
+
+    if search is not None and q is None:
+        new_search, cand = search_lib.candidates(cfg, params, store, search, x)
+        idx, qs, n_above = jax.lax.cond(
+            new_search.valid,
+            lambda _: select(cand.q, cand.idx),
+            lambda _: select(store_distances(cfg, store, x)),
+            None,
+        )
+        search = add_prune.tree_where(ok, new_search, search)
+        # a filler slot (-1: fewer live candidates than A) is read from slot 0 and not written
+        g = (jnp.maximum(idx, 0) + base).reshape(-1)
+        g_write = jnp.where(idx.reshape(-1) >= 0, g, O * K + jnp.arange(O * A, dtype=jnp.int32))
+    else:
+        if q is None:
+            q = store_distances(cfg, store, x)
+        idx, qs, n_above = select(q)
+        g = g_write = (idx + base).reshape(-1)
     sub = lay.unpack(take_rows(store, g))
-    qf = jnp.take_along_axis(q, idx, 1).reshape(-1)
+    qf = qs.reshape(-1)
     live = jnp.isfinite(qf)
     wf, dwf, ddwf = kernels.kernel(jnp.where(live, qf, 0.0), cfg.kernel)
     wf, dwf, ddwf = (jnp.where(live, a, 0.0) for a in (wf, dwf, ddwf))
@@ -123,10 +156,12 @@ def update_store(
 
     # writes: the active set, then the new RFs (a new RF's slot is free, so when it lies in the
     # active set its row there is unchanged and the later write wins)
-    store = put_rows(store, g, rows)
+    store = put_rows(store, g_write, rows, drop=g_write is not g)
     if add:
         store = put_rows(store, slot, new_rows, drop=True)
-    return store, yp, Flags(refused, do_prune, saturated, capped)
+        if search is not None:
+            search = search_lib.add_slots(search, slot - base[:, 0], written)
+    return store, yp, Flags(refused, do_prune, saturated, capped), search
 
 
 def _check_xy(cfg: LWPRConfig, x: jax.Array, y: jax.Array) -> None:
@@ -157,10 +192,14 @@ def update_impl(
     ok = finite & valid
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
-    store, yp, fl = update_store(cfg, p, state.store, xn, yn, ok, q, add)
+    use_search = cfg.uses_search and q is None
+    store, yp, fl, search = update_store(
+        cfg, p, state.store, xn, yn, ok, q, add, state.search if use_search else None
+    )
     i32 = jnp.int32
     state = state._replace(
         store=store,
+        search=search if use_search else search_lib.invalidate(state.search),
         n_data=state.n_data + ok.astype(i32),
         n_skipped=state.n_skipped + (~finite & valid).astype(i32),
         n_refused=state.n_refused + fl.refused.astype(i32),
@@ -299,5 +338,6 @@ def add_rf(
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
     do = jnp.arange(O) == output
     store, written, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
-    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32))
+    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
+                           search=search_lib.invalidate(state.search))
     return add_prune.count_rejected(state, do, written, refused)
