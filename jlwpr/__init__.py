@@ -5,7 +5,7 @@ Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005)
 capacity, static active sets and vmappable hyperparameters. See ``docs/lwpr_notes.md``.
 """
 
-from jlwpr._src.grow import at_limits, resize
+from jlwpr._src.grow import at_limits, resize, run_growing
 from jlwpr._src.io import FORMAT_VERSION, load, save
 from jlwpr._src.metric import (
     LWPRRateState,
@@ -47,6 +47,7 @@ __all__ = [
     "prior_learner",
     "reference_metric_optimizer",
     "resize",
+    "run_growing",
     "save",
     "scale_by_lwpr_rate",
     "scale_by_transient",

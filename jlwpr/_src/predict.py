@@ -8,7 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import kernels
+from . import grow, kernels
 from .params import LWPRConfig, check_input_array
 from .regression import project, used_directions
 from .state import LWPRState, RFState, RFStore, fields, layout, store_distances, take_rows
@@ -221,7 +221,17 @@ def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf:
     return yp * p.norm_out, None if cf is None else cf * p.norm_out, w_max
 
 
-@functools.partial(jax.jit, static_argnames=("conf", "dense", "return_max_w"))
+BLOCK = 256  #: queries per compiled call of a batched `predict`.
+
+
+@functools.partial(jax.jit, static_argnames=("conf", "dense"))
+def _predict_batch(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf: bool):
+    """(yp, conf, w_max) of the (B, n_in) queries ``x``, one after the other (``lax.map``:
+    memory O(capacity) whatever B; with ``conf`` each query keeps its active-set branch)."""
+    fn = functools.partial(_predict_one, state, cutoff=cutoff, dense=dense, conf=conf)
+    return jax.lax.map(fn, x) if x.ndim == 2 else fn(x)
+
+
 def predict(
     state: LWPRState,
     x: jax.Array,
@@ -235,10 +245,12 @@ def predict(
 
     Args:
       state: the model.
-      x: (n_in,) or (B, n_in) raw inputs. For many queries pass the batch: it is mapped
-        sequentially (``lax.map``), in memory O(capacity) whatever B, and compiles once per
-        B. Do not ``jax.vmap`` the single-query call over a large batch: vmap evaluates every
-        query's pass over all slots at once (10,000 queries × 9,000 slots asked for 59 GB).
+      x: (n_in,) or (B, n_in) raw inputs. For many queries pass the batch: called eagerly, it
+        runs in compiled blocks of ``BLOCK`` queries (fewer: the next power of two; the last
+        block padded), so it compiles at most log₂(BLOCK) + 1 shapes whatever B, and each block maps its queries one after the other, in memory
+        O(capacity). Do not ``jax.vmap`` the single-query call over a large batch: vmap
+        evaluates every query's pass over all slots at once (10,000 queries × 9,000 slots
+        asked for 59 GB).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
       conf: also return the confidence bounds (spec §4). Without them, a model with
         ``linear_cache`` predicts in one pass over the linear models of all K_max RFs.
@@ -257,10 +269,17 @@ def predict(
     x = jnp.asarray(x)
     if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
         raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")
-    fn = functools.partial(_predict_one, state, cutoff=cutoff, dense=dense, conf=conf)
-    # a batch is a sequential lax.map: memory stays O(K_max), and with ``conf`` each query keeps
-    # its cheap active-set branch
-    yp, cf, wm = jax.lax.map(fn, x) if x.ndim == 2 else fn(x)
+    if x.ndim == 1 or x.shape[0] == 0 or grow.is_traced(state, x, cutoff):
+        yp, cf, wm = _predict_batch(state, x, cutoff, dense, conf)
+    else:
+        B = x.shape[0]
+        size = min(BLOCK, 1 << (B - 1).bit_length())  # a power of two up to BLOCK
+        pad = -B % size
+        xs = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, cfg.n_in))]) if pad else x
+        parts = [_predict_batch(state, xs[i : i + size], cutoff, dense, conf)
+                 for i in range(0, B + pad, size)]
+        yp, cf, wm = (None if parts[0][k] is None else jnp.concatenate([p[k] for p in parts])[:B]
+                      for k in range(3))
     out = (yp,)
     if conf:
         out += (cf,)
