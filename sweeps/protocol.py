@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jlwpr
 from sweeps.closed_loop import ClosedLoop, LoopParams, LoopState, Reference
 from sweeps.trajectory import SPEEDS, cycle_time
 
@@ -91,6 +92,17 @@ class StageResult(NamedTuple):
     q_logs: dict  #: cycle index -> (T, n) joint positions of the kept cycles.
 
 
+def _run_chunk(loop: ClosedLoop, model, params: LoopParams, state: LoopState, ref: Reference):
+    """One jitted chunk of the loop; an LWPR learner grows between chunks, and a chunk that
+    needed more room than its learner had is run again from its start (`jlwpr.run_growing`)."""
+    if state.lwpr is None:
+        return loop.run(model, params, state, ref)
+    return jlwpr.run_growing(
+        lambda s: loop.run(model, params, s, ref), state,
+        get=lambda s: s.lwpr, put=lambda s, lw: s._replace(lwpr=lw),
+    )
+
+
 def run_stage(
     loop: ClosedLoop,
     model,
@@ -106,7 +118,8 @@ def run_stage(
 ) -> tuple[LoopState, StageResult]:
     """Run ``n_cycles`` cycles of ``ref``, keeping the joint logs of the cycles in ``keep``.
 
-    Each cycle is run as jitted scans over ``chunk`` control steps (default: the whole cycle);
+    Each cycle is run as jitted scans over ``chunk`` control steps (default: the whole cycle),
+    between which the learner grows (`_run_chunk`);
     a common chunk length for the slow and the fast reference (864 steps = one fast cycle = a
     fifth of a slow one) compiles the loop once for both.
     """
@@ -119,7 +132,7 @@ def run_stage(
     for c in range(n_cycles):
         logs = []
         for piece in pieces:
-            state, log = loop.run(model, params, state, piece)
+            state, log = _run_chunk(loop, model, params, state, piece)
             logs.append((np.asarray(log.q), np.asarray(log.n_rfs)))
         q = np.concatenate([a for a, _ in logs])
         n_rfs = np.concatenate([b for _, b in logs])

@@ -275,18 +275,25 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
     )
 
 
+LOOP_CAPACITY = 512  #: RF slots per output a closed loop's learner starts with (fewer compilations).
+
+
 def init_lwpr(
     settings: Settings, norm_in=None, norm_out=None, n: int = 6, *, params=None
 ) -> jlwpr.LWPRState:
-    """An empty LWPR model for (q, qd, qdd) -> tau, allocated at the settings' sizes (the
-    closed loop runs inside ``jit``, where a model cannot grow: `jlwpr.at_limits`).
+    """An empty LWPR model for (q, qd, qdd) -> tau whose limits are the settings' sizes.
+
+    It is allocated at the settings' active set and PLS depth and at most ``LOOP_CAPACITY``
+    slots per output; `sweeps.protocol.run_stage` grows the capacity between chunks up to
+    ``settings.capacity``. A run that cannot grow (a vmapped sweep) allocates the limits
+    (`jlwpr.at_limits`).
 
     The hyperparameters are the settings' (`lwpr_params`), or ``params`` (e.g. traced under
     ``jax.vmap`` in a sweep; then ``norm_in``/``norm_out`` are not needed).
     """
     if params is None:
         params = lwpr_params(settings, norm_in, norm_out, n)
-    return jlwpr.at_limits(jlwpr.init(
+    lw = jlwpr.init(
         3 * n,
         n,
         capacity=settings.capacity,
@@ -295,4 +302,7 @@ def init_lwpr(
         diag_only=True,
         linear_cache=True,  # the closed loop predicts over all RFs at every step (cutoff 0)
         params=params,
-    ))
+    )
+    c = jlwpr.at_limits(lw).config
+    return jlwpr.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, LOOP_CAPACITY)),
+                        max_reg=c.max_reg, active_size=c.active_size)

@@ -297,7 +297,7 @@ def make_run_one(exp: Experiment, task: Task, prior: str,
                                                       mode=task.mode, plant=task.plant))
 
         def run_one(h: Hyper) -> Metrics:
-            lw = init_lwpr(exp.settings, params=h.lwpr)
+            lw = jlwpr.at_limits(init_lwpr(exp.settings, params=h.lwpr))
             state = loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
             params = LoopParams(gains=exp.gains, kappa=h.kappa)
             curves = {}
@@ -315,7 +315,7 @@ def make_run_one(exp: Experiment, task: Task, prior: str,
 
     def run_one(h: Hyper) -> Metrics:
         learner = jlwpr.prior_learner(prior_fn, mode=task.mode, kappa=h.kappa)
-        state = init_lwpr(exp.settings, params=h.lwpr)
+        state = jlwpr.at_limits(init_lwpr(exp.settings, params=h.lwpr))
 
         def sample(st, xy):
             yp, st = learner.predict(st, xy[0])
