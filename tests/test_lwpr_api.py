@@ -132,14 +132,17 @@ def test_load_reads_format_1_files(tmp_path, stream):
     with np.load(path) as f:
         meta = json.loads(str(f["__meta__"]))
         arrays = {k: f[k] for k in f.files if k != "__meta__"}
-    n = meta["n_leaves"]
-    old = [arrays[f"leaf_{i:04d}"] for i in range(n) if i != 4]  # leaf 4 is store.lin
-    meta.update(format_version=1, n_leaves=n - 1)
+    names = [n for n, k in meta.pop("fields") for _ in range(k)]
+    newer = ("n_capped", "n_rejected", "search")  # fields format 1 did not have either
+    old = [arrays[f"leaf_{i:04d}"] for i, name in enumerate(names)
+           if i != 4 and name not in newer]  # leaf 4 is store.lin
+    meta.update(format_version=1, n_leaves=len(old))
     v1 = tmp_path / "v1.npz"
     np.savez(v1, __meta__=np.asarray(json.dumps(meta)),
              **{f"leaf_{i:04d}": a for i, a in enumerate(old)})
     r = jlwpr.load(v1)
-    assert r.config == s.config and _leaves_equal(r, s)
+    assert not bool(r.search.valid)  # the derived search cache starts afresh
+    assert r.config == s.config and _leaves_equal(r._replace(search=s.search), s)
     meta.update(format_version=7)
     np.savez(v1, __meta__=np.asarray(json.dumps(meta)),
              **{f"leaf_{i:04d}": a for i, a in enumerate(old)})

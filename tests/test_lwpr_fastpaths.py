@@ -124,6 +124,8 @@ def test_prior_learner_shared_distances_equal_separate_steps(linear_cache):
         s_ref2 = ref_update(s_new, x, y)
         st, _ = learner.update(s_new, x, y)
         # the same operations; the two programs are fused differently (an ulp here and there)
-        for a, b in zip(jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(s_ref2),
+        # (the search caches differ: the reference's update keeps its own)
+        model, ref_model = st._replace(search=None), s_ref2._replace(search=None)
+        for a, b in zip(jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(ref_model),
                         strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)

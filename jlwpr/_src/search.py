@@ -64,7 +64,8 @@ class Candidates(NamedTuple):
 
 
 def candidates(cfg: LWPRConfig, params: LWPRParams, store, search: Search, x: jax.Array):
-    """(search', Candidates) at x̂: refreshed when x̂ left the radius or the set is invalid.
+    """(search', Candidates) at x̂, in slot order: refreshed when x̂ left the radius or the set
+    is invalid.
 
     ``search'.valid`` is False when no candidate set is exact at x̂ (more than C RFs of an
     output are near): the caller then reads all slots.
@@ -77,7 +78,10 @@ def candidates(cfg: LWPRConfig, params: LWPRParams, store, search: Search, x: ja
         return search._replace(n_refresh=jnp.zeros((), jnp.int32), n_full=jnp.zeros((), jnp.int32))
 
     new = jax.lax.cond(stale, lambda _: refresh(cfg, params, store, x), keep, None)
-    new = new._replace(n_refresh=search.n_refresh + new.n_refresh,
+    # in slot order, as the pass over all slots sees them: where more RFs are near than the
+    # active set holds, both keep the same ones (the lowest slots, `kernels.select_active`)
+    key = jnp.sort(jnp.where(new.idx >= 0, new.idx, K), axis=1)
+    new = new._replace(idx=jnp.where(key < K, key, -1), n_refresh=search.n_refresh + new.n_refresh,
                        n_full=search.n_full + new.n_full)
     g = (jnp.maximum(new.idx, 0) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
     active = store.i[g, fields(cfg).active.offset] != 0
