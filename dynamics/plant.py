@@ -28,6 +28,9 @@ stiction model, as in RTB). The brax plant is first order everywhere: error O(dt
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
 import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -165,12 +168,26 @@ def _rk4_step(robot: Robot, dt, state: NativeState, tau: jax.Array) -> NativeSta
     return NativeState(q=q + (dt / 6.0) * sum_q, qd=qd + (dt / 6.0) * sum_v)
 
 
+@functools.cache
+def _import_mjx() -> None:
+    """Import ``mujoco.mjx`` (which brax imports) without its two lines about the optional
+    NVIDIA Warp backend ("Failed to import warp: ..."): mjx prints them whenever Warp is not
+    installed, which is the normal case on a CPU. Any other output is passed through."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        import mujoco.mjx  # noqa: F401
+    for line in out.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+            print(line)
+
+
 def brax_system(robot: Robot, dt: float = 5e-4):
     """The brax ``System``: ``brax.io.mjcf.load_model(dynamics.mjcf.mj_model(robot, dt))``.
 
     Exact inertials (patched MjModel), joint damping G^2 B, armature G^2 Jm, motors with gear 1,
-    Euler integrator. brax's "not maintained" warning is silenced.
+    Euler integrator. brax's "not maintained" warning and mjx's Warp messages are silenced.
     """
+    _import_mjx()
     from brax.io import mjcf as brax_mjcf
 
     from dynamics.mjcf import mj_model
@@ -204,6 +221,7 @@ def brax_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:
       kinematic caches).
     """
     dt, torque_limit = _check_robot(robot, dt, torque_limit)
+    _import_mjx()
     from brax.generalized import pipeline
 
     sys = brax_system(robot, dt)
