@@ -176,7 +176,7 @@ def run(args) -> dict:
     total = 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
     bar = tqdm(total=total, unit="cycle", disable=args.no_progress, file=sys.stdout)
     results = {p.name: {} for p in protocols}
-    rfs, t_switch, qlogs, timing = {}, {}, {}, {}
+    rfs, t_switch, qlogs, timing, room = {}, {}, {}, {}, {}
 
     def summary(complete: bool) -> dict:
         return dict(
@@ -191,6 +191,7 @@ def run(args) -> dict:
             rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
                           for k, r in results[p.name].items()} for p in protocols},
             final_rfs={k: np.asarray(v[-1]).tolist() for k, v in rfs.items()},
+            room=room,
             machine=dict(python=platform.python_version(), jax=jax.__version__,
                          cpus=os.cpu_count(), backend=jax.default_backend()),
         )
@@ -228,10 +229,16 @@ def run(args) -> dict:
                 slow_rfs = np.concatenate([ra.n_rfs, rb.n_rfs])
             else:
                 slow_rms, slow_rfs = ra.rms, ra.n_rfs
-            _, fa = proto.run_stage(loop, model, params, branch, refs["fast"], f1, chunk=chunk,
-                                    progress=bar)
-            _, fb = proto.run_stage(loop, model, params, state, refs["fast"], f2, chunk=chunk,
-                                    progress=bar)
+            end_a, fa = proto.run_stage(loop, model, params, branch, refs["fast"], f1,
+                                        chunk=chunk, progress=bar)
+            end_b, fb = proto.run_stage(loop, model, params, state, refs["fast"], f2,
+                                        chunk=chunk, progress=bar)
+            ends = (end_a.lwpr, end_b.lwpr)
+            room[name] = dict(
+                refused=np.maximum(*(np.asarray(e.n_refused) for e in ends)).tolist(),
+                capacity=max(e.config.capacity for e in ends),
+                capacity_limit=ends[0].config.capacity_limit,
+            )
             results[protocols[0].name][name] = {"slow": ra.rms, "fast": fa.rms}
             results[protocols[1].name][name] = {"slow": slow_rms[:s2], "fast": fb.rms}
             rfs[name] = np.concatenate([slow_rfs, fb.n_rfs])
@@ -292,6 +299,11 @@ def print_summary(summary: dict) -> None:
         print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
               f"{t['sim_s']:7.1f} sim-s  {t['realtime']:5.2f}x real time")
     print(f"total {summary['total_wall_s']:.0f} s")
+    for name, r in summary.get("room", {}).items():
+        if any(r["refused"]):
+            print(f"REFUSED: {name} refused {sum(r['refused'])} RFs for lack of room "
+                  f"(per joint {r['refused']}, capacity limit {r['capacity_limit']}): its "
+                  "errors are bound by the capacity, not by the method")
     for name, reason in summary["diverged"].items():
         print(f"DIVERGED: {name}: {reason} (limit {summary['diverge_at_deg']:g} deg)")
 
