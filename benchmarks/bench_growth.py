@@ -8,7 +8,8 @@ The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, c
 init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread. It
 prints the wall time of the first pass from an empty model (compilations and growth included),
 the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
-its counters and the nMSE of every 11th sample (held out). The same script runs unchanged on
+its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
+time of one batched prediction of 10,000 queries (first call and again). The same script runs unchanged on
 code from before growing sizes (``PYTHONPATH=<old checkout>``), for the side-by-side figure.
 """
 
@@ -51,7 +52,15 @@ def main(argv=None) -> dict:
     steady = time.perf_counter() - t0
     pred = np.asarray(jlwpr.predict(state, X[test]))
     nmse = np.mean((pred - Y[test]) ** 2, 0) / Y[test].var(0)
+    queries = np.resize(X, (10000, 18))
+    t0 = time.perf_counter()
+    jax.block_until_ready(jlwpr.predict(state, queries))
+    predict_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(jlwpr.predict(state, queries))
+    predict_again = time.perf_counter() - t0
     cfg = again.config
+    store_bytes = sum(a.nbytes for a in jax.tree_util.tree_leaves(state.store))
     out = dict(
         samples=int(len(Xtr)),
         outputs=args.outputs,
@@ -63,12 +72,17 @@ def main(argv=None) -> dict:
         n_refused=np.asarray(state.n_refused).tolist(),
         n_saturated=np.asarray(state.n_saturated).tolist(),
         test_nmse=nmse.round(4).tolist(),
+        bytes_per_slot=store_bytes / (args.outputs * state.config.capacity),
+        predict_10000_first_s=predict_first,
+        predict_10000_again_s=predict_again,
         jax=jax.__version__,
     )
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
           f"({out['first_pass_per_s']:.0f}/s incl. compilation), steady {out['steady_per_s']:.0f}"
           f" samples/s; sizes {out['sizes']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
-          f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}")
+          f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}; "
+          f"{out['bytes_per_slot']:.0f} bytes per slot; predict 10,000 queries: "
+          f"{predict_first:.1f} s (with compilation), {predict_again:.1f} s again")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)
