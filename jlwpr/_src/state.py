@@ -1,4 +1,5 @@
-"""Model state: fixed-capacity stacked receptive fields with masks (spec §1, §8)."""
+"""Model state: stacked receptive fields in packed slots with masks, sized by the config
+(spec §1, §8; ``docs/growth.md``)."""
 
 from __future__ import annotations
 
