@@ -1,8 +1,9 @@
 """jlwpr: Locally Weighted Projection Regression (LWPR) in pure JAX.
 
 A faithful, functional re-implementation of the reference LWPR library (Klanke, Vijayakumar,
-Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005) with fixed
-capacity, static active sets and vmappable hyperparameters. See ``docs/lwpr_notes.md``.
+Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005) with static
+shapes that grow with the model between compiled chunks, an exact candidate search for the
+active set and vmappable hyperparameters. See ``docs/lwpr_notes.md`` and ``docs/growth.md``.
 """
 
 from jlwpr._src.grow import at_limits, resize, run_growing
