@@ -52,8 +52,9 @@ def refresh(cfg: LWPRConfig, params: LWPRParams, store, x: jax.Array) -> Search:
     neg, ids = jax.lax.top_k(-r, min(C + 1, K))
     idx = jnp.where(jnp.isfinite(neg[:, :C]), ids[:, :C], -1).astype(jnp.int32)
     rho = jnp.min(-neg[:, C]) if K > C else jnp.asarray(jnp.inf, x.dtype)
-    return Search(idx=idx, x_ref=x, rho=rho.astype(x.dtype), valid=rho > 0,
-                  n_refresh=jnp.ones((), jnp.int32), n_full=(rho <= 0).astype(jnp.int32))
+    zero = jnp.zeros((), jnp.int32)
+    return Search(idx=idx, x_ref=x, rho=rho.astype(x.dtype), valid=rho > 0, n_refresh=zero,
+                  n_full=zero)
 
 
 class Candidates(NamedTuple):
@@ -74,15 +75,13 @@ def candidates(cfg: LWPRConfig, params: LWPRParams, store, search: Search, x: ja
     dx = x - search.x_ref
     stale = ~search.valid | (jnp.sqrt(jnp.sum(dx * dx)) >= search.rho)
 
-    def keep(_):
-        return search._replace(n_refresh=jnp.zeros((), jnp.int32), n_full=jnp.zeros((), jnp.int32))
-
-    new = jax.lax.cond(stale, lambda _: refresh(cfg, params, store, x), keep, None)
+    new = jax.lax.cond(stale, lambda _: refresh(cfg, params, store, x), lambda _: search, None)
     # in slot order, as the pass over all slots sees them: where more RFs are near than the
     # active set holds, both keep the same ones (the lowest slots, `kernels.select_active`)
     key = jnp.sort(jnp.where(new.idx >= 0, new.idx, K), axis=1)
-    new = new._replace(idx=jnp.where(key < K, key, -1), n_refresh=search.n_refresh + new.n_refresh,
-                       n_full=search.n_full + new.n_full)
+    new = new._replace(idx=jnp.where(key < K, key, -1),
+                       n_refresh=search.n_refresh + stale.astype(jnp.int32),
+                       n_full=search.n_full + (stale & ~new.valid).astype(jnp.int32))
     g = (jnp.maximum(new.idx, 0) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
     active = store.i[g, fields(cfg).active.offset] != 0
     c = store.c[g]

@@ -82,7 +82,8 @@ def update_store(
         qs = jnp.take_along_axis(q, pos, 1)
         return (pos if slots is None else jnp.take_along_axis(slots, pos, 1)), qs, n_above
 
-    if search is not None and q is None:
+    fillers = search is not None and q is None  # the active set may hold empty entries
+    if fillers:
         new_search, cand = search_lib.candidates(cfg, params, store, search, x)
         idx, qs, n_above = jax.lax.cond(
             new_search.valid,
@@ -156,7 +157,7 @@ def update_store(
 
     # writes: the active set, then the new RFs (a new RF's slot is free, so when it lies in the
     # active set its row there is unchanged and the later write wins)
-    store = put_rows(store, g_write, rows, drop=g_write is not g)
+    store = put_rows(store, g_write, rows, drop=fillers)
     if add:
         store = put_rows(store, slot, new_rows, drop=True)
         if search is not None:
