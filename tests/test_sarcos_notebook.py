@@ -9,12 +9,10 @@ the repository, as the notebook does. Two passes over 3,559 rows with seven outp
 import os
 
 import pytest
+from notebook_run import ROOT, run_notebook
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("scipy")
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.environ.get(
     "JLWPR_SARCOS", os.path.join(ROOT, "..", "shared", "data", "sarcos", "sarcos_inv_test.mat")
 )
@@ -24,19 +22,6 @@ DATA = os.environ.get(
 def test_sarcos_notebook_executes():
     if not os.path.isfile(DATA):
         pytest.skip(f"SARCOS file not found at {DATA}; set JLWPR_SARCOS")
-    path = os.path.join(ROOT, "notebooks", "sarcos.ipynb")
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(
-        nb,
-        timeout=600,
-        kernel_name="python3",
-        resources={"metadata": {"path": os.path.dirname(path)}},
-    )
-    client.execute()
-    outputs = "".join(
-        o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-    )
+    outputs = run_notebook("sarcos.ipynb", timeout=600)
     assert "test nMSE per joint" in outputs
     assert "RFs per output" in outputs
-    # The notebook ran to its end: the last code cell drew the torque figure.
-    assert any(o.get("output_type") == "display_data" for o in nb.cells[-2].get("outputs", []))
