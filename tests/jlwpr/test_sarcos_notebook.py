@@ -9,7 +9,8 @@ the repository, as the notebook does. Two passes over 3,559 rows with seven outp
 import os
 
 import pytest
-from notebook_run import ROOT, run_notebook
+
+from tests.notebook_run import ROOT, run_notebook
 
 pytest.importorskip("scipy")
 

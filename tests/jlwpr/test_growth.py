@@ -7,7 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lwpr_utils import CONFIGS, cross_data, jlwpr
+
+import jlwpr
+from tests.jlwpr.datasets import CONFIGS, cross_data
 
 SIZES = ("capacity", "max_reg", "active_size")
 

@@ -11,9 +11,8 @@ import pytest
 from sweeps import sweep as sw
 from sweeps.experiment import experiment
 from sweeps.settings import Settings
-from tests.subprocess_run import run_python
+from tests.subprocess_run import ROOT, run_python
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STREAM = sw.Task(kind="stream", stages=("slow",), n_cycles=(("slow", 2), ("fast", 1)), steps=120,
                  plant="native")
 #: two ordinary configurations and an absurd init_D (RFs so narrow that the capacity fills at

@@ -22,11 +22,6 @@ from dynamics.aba import aba  # noqa: E402
 DT = 5e-4
 
 
-@pytest.fixture(scope="module")
-def robot():
-    return dynamics.puma560()
-
-
 def _robots():
     nominal = dynamics.puma560()
     offsets = nominal._replace(offset=jnp.array([0.3, -0.2, 1.0, 0.5, -0.7, 2.0]))

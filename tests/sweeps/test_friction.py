@@ -17,8 +17,8 @@ from sweeps import protocol as proto
 from sweeps import trajectory as tr
 from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
 from sweeps.settings import FRICTION_READINGS, OMEGA_DEFAULTS, InputError, Settings
+from tests.subprocess_run import ROOT
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 READINGS = ("rtb", "eq9", "none")
 
 # ----------------------------------------------------------------------------- with_friction
@@ -122,7 +122,7 @@ def slow():
     return traj
 
 
-N_STEPS = 540  # one ray, out and back (as tests/test_sweeps_control.py)
+N_STEPS = 540  # one ray, out and back (as tests/sweeps/test_control.py)
 
 
 def _ct(robot, model, traj, plant):

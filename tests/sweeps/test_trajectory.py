@@ -11,11 +11,6 @@ DT = 1.0 / 400.0
 
 
 @pytest.fixture(scope="module")
-def robot():
-    return dynamics.puma560()
-
-
-@pytest.fixture(scope="module")
 def slow(robot):
     return tr.joint_trajectory(robot, tr.SPEEDS["slow"], DT)
 

@@ -4,9 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lwpr_utils import cross_data, jlwpr
 
+import jlwpr
 from jlwpr._src import kernels, regression
+from tests.jlwpr.datasets import cross_data
 
 F64 = jnp.float64
 

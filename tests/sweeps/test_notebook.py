@@ -2,7 +2,7 @@
 
 import os
 
-from notebook_run import run_notebook
+from tests.notebook_run import run_notebook
 
 
 def test_sweeps_notebook_executes(tmp_path):

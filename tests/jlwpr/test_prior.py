@@ -12,11 +12,6 @@ import jlwpr
 
 
 @pytest.fixture(scope="module")
-def robot():
-    return dynamics.puma560()
-
-
-@pytest.fixture(scope="module")
 def model(robot):
     """The controller's model: +10 % on masses, inertias, armature and friction."""
     return dynamics.perturb(robot, scale=1.1)

@@ -1,6 +1,6 @@
 """Execute notebooks/lwpr_basics.ipynb (kernel python3) and check it runs without errors."""
 
-from notebook_run import run_notebook
+from tests.notebook_run import run_notebook
 
 
 def test_lwpr_basics_notebook_executes():

@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from test_lwpr_utils import CONFIGS, cross, cross_data, cross_grid, jlwpr, nmse
+
+import jlwpr
+from tests.jlwpr.datasets import CONFIGS, cross, cross_data, cross_grid, nmse
 
 F32, F64 = jnp.float32, jnp.float64
 

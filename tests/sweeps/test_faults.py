@@ -22,8 +22,7 @@ from sweeps import grid, paper
 from sweeps import protocol as proto
 from sweeps import sweep as sw
 from sweeps.settings import InputError, Settings
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.subprocess_run import ROOT
 
 # ----------------------------------------------------------------------------- settings
 

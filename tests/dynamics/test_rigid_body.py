@@ -9,15 +9,10 @@ import pinocchio as pin
 import pytest
 
 import dynamics
-from tests.oracles import pinocchio_model, pinocchio_tool_placement, rtb_puma
+from tests.dynamics.oracles import pinocchio_model, pinocchio_tool_placement, rtb_puma
 
 N_STATES = 1000
 TOL = 1e-10
-
-
-@pytest.fixture(scope="module")
-def robot():
-    return dynamics.puma560()
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,12 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lwpr_utils import (
+
+import jlwpr
+from tests.jlwpr.datasets import (
     REFERENCE,
     cross_grid,
     fit_seeds,
-    jlwpr,
     nmse,
     onedim_data,
     onedim_f,

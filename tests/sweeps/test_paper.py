@@ -10,8 +10,7 @@ import pytest
 
 from sweeps import protocol as proto
 from sweeps import report
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.subprocess_run import ROOT
 
 
 def test_eval_cycles():
