@@ -5,7 +5,7 @@ They are meant for float64: enable it with ``jax.config.update("jax_enable_x64",
 creating a robot (this package never flips it for you).
 """
 
-from dynamics.friction import friction
+from dynamics.friction import coulomb, friction
 from dynamics.kinematics import fkine, link_frames
 from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
 from dynamics.plant import (
@@ -13,7 +13,6 @@ from dynamics.plant import (
     Plant,
     brax_plant,
     brax_system,
-    coulomb,
     native_plant,
     rollout,
 )

@@ -14,6 +14,15 @@ import jax.numpy as jnp
 from dynamics.robot import Robot, check_joint_vector, friction_coefficients
 
 
+def coulomb(robot: Robot, qd: jax.Array) -> jax.Array:
+    """Joint-side Coulomb torque |G| Tc(sign qd): |G|Tc+ (qd > 0), |G|Tc- < 0 (qd < 0), 0 at 0.
+
+    The Coulomb part of `friction` (the torque needed to overcome it; eq. 9's C_f sign(qd)), (n,).
+    """
+    _, coulomb_pos, coulomb_neg = friction_coefficients(robot)
+    return jnp.where(qd > 0, coulomb_pos, jnp.where(qd < 0, coulomb_neg, 0.0))
+
+
 def friction(robot: Robot, qd) -> jax.Array:
     """Torque needed to overcome friction, tau_f = G^2 B qd + |G| Tc(sign qd), (n,).
 
@@ -23,6 +32,5 @@ def friction(robot: Robot, qd) -> jax.Array:
     away from qd = 0).
     """
     qd = check_joint_vector(robot, "qd", qd)
-    viscous, coulomb_pos, coulomb_neg = friction_coefficients(robot)
-    coulomb = jnp.where(qd > 0, coulomb_pos, jnp.where(qd < 0, coulomb_neg, 0.0))
-    return viscous * qd + coulomb
+    viscous, _, _ = friction_coefficients(robot)
+    return viscous * qd + coulomb(robot, qd)

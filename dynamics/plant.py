@@ -39,8 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynamics.friction import coulomb
 from dynamics.model import forward_dynamics
-from dynamics.robot import Robot, friction_coefficients
+from dynamics.robot import Robot
 
 PlantState = Any  # a pytree with fields .q (n,) and .qd (n,)
 
@@ -98,15 +99,6 @@ def _check_state(state: PlantState, n: int, dtype) -> None:
 
 def _saturate(tau: jax.Array, torque_limit: jax.Array | None) -> jax.Array:
     return tau if torque_limit is None else jnp.clip(tau, -torque_limit, torque_limit)
-
-
-def coulomb(robot: Robot, qd: jax.Array) -> jax.Array:
-    """Joint-side Coulomb torque |G| Tc(sign qd): |G|Tc+ (qd > 0), |G|Tc- < 0 (qd < 0), 0 at 0.
-
-    The Coulomb part of `dynamics.friction` (the torque needed to overcome it), (n,).
-    """
-    _, coulomb_pos, coulomb_neg = friction_coefficients(robot)
-    return jnp.where(qd > 0, coulomb_pos, jnp.where(qd < 0, coulomb_neg, 0.0))
 
 
 def native_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:

@@ -2,7 +2,8 @@
 
 These are the "known dynamics" of the paper (spec `experiment.md` section 3): pure JAX functions
 x -> tau, (3n,) -> (n,), that the learner differentiates with `jax.jacfwd`/`jax.jacrev` to
-initialise its receptive fields from the first-order Taylor expansion (paper eq. 8).
+initialise its receptive fields from the first-order Taylor expansion (paper eq. 8): the
+prior a `jlwpr` learner takes.
 Their friction is the robot's (its reading of eq. 9: `dynamics.with_friction`).
 """
 
@@ -18,8 +19,6 @@ from dynamics.model import gravity, inverse_dynamics
 from dynamics.rnea import rnea
 from dynamics.robot import Robot
 
-Prior = Callable[[jax.Array], jax.Array]
-
 PRIOR_KINDS = ("full", "rbd", "gravity", "friction", "none")
 
 
@@ -32,7 +31,7 @@ def split_x(robot: Robot, x) -> tuple[jax.Array, jax.Array, jax.Array]:
     return x[:n], x[n : 2 * n], x[2 * n :]
 
 
-def make_prior(robot: Robot, kind: str) -> Prior | None:
+def make_prior(robot: Robot, kind: str) -> Callable[[jax.Array], jax.Array] | None:
     """The prior of the given kind, built from a (typically perturbed) robot.
 
     Kinds:
