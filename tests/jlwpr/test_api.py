@@ -79,7 +79,7 @@ def test_bad_sample_shapes_raise():
     with pytest.raises(ValueError):
         jlwpr.update(s, jnp.zeros(3), jnp.zeros(1))
     with pytest.raises(ValueError):
-        jlwpr.predict(s, jnp.zeros((4, 3)))
+        jlwpr.predict(s, jnp.zeros((4, 3))).mean
 
 
 def test_determinism(stream):
@@ -160,7 +160,7 @@ def test_capacity_overflow_refuses_and_keeps_rfs(stream):
     s2, _ = jlwpr.fit(s1, X[200:2000], Y[200:2000])
     assert int(jlwpr.num_rfs(s2)[0]) == 6 and int(s2.n_refused[0]) > int(s1.n_refused[0])
     np.testing.assert_array_equal(s2.rfs.c, s1.rfs.c)  # centres are never overwritten
-    assert np.all(np.isfinite(np.asarray(jlwpr.predict(s2, cross_grid()[0]))))
+    assert np.all(np.isfinite(np.asarray(jlwpr.predict(s2, cross_grid()[0]).mean)))
     full = jlwpr.add_rf(s2, jnp.zeros(2), 1.0)
     assert int(full.n_refused[0]) == int(s2.n_refused[0]) + 1
 
@@ -197,7 +197,7 @@ def test_float32_and_float64_agree(stream):
             s = jlwpr.init(2, 1, capacity=96, dtype=dt, **CONFIGS["B"])
             s, yp = jlwpr.fit(s, X, Y)
             assert yp.dtype == dt and s.rfs.M.dtype == dt
-            p = np.asarray(jlwpr.predict(s, G), np.float64)[:, 0]
+            p = np.asarray(jlwpr.predict(s, G).mean, np.float64)[:, 0]
             out[dt] = (p, int(jlwpr.num_rfs(s)[0]), nmse(YT, p))
     (p32, n32, e32), (p64, n64, e64) = out[F32], out[F64]
     assert abs(n32 - n64) <= 2
@@ -226,14 +226,27 @@ def test_vmap_over_hyperparameters_equals_separate_runs(stream):
 
 
 def test_numeric_hyperparameters_do_not_retrace(stream):
+    """Traces counted by JAX's public trace events (``jax.monitoring``): the first fit traces
+    (its chunk length is used by no other test), the second, with other numbers, traces nothing."""
     X, Y = stream
     a = jlwpr.init(2, 1, capacity=32, w_gen=0.1)
     b = jlwpr.init(2, 1, capacity=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
-    chunk = jlwpr._src.update._fit_chunk
-    jlwpr.fit(a, X[:100], Y[:100])
-    n = chunk._cache_size()
-    jlwpr.fit(b, X[:100], Y[:100])
-    assert chunk._cache_size() == n
+    traced = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced.append(kwargs.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        jlwpr.fit(a, X[:100], Y[:100], chunk=37)
+        first = list(traced)
+        traced.clear()
+        jlwpr.fit(b, X[:100], Y[:100], chunk=37)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert first, "the listener saw no trace of the first fit"
+    assert traced == []
 
 
 def test_outputs_are_independent(stream):
@@ -256,7 +269,7 @@ def test_custom_optax_metric_optimizer(stream):
     s = jlwpr.init(2, 1, capacity=96, metric_optimizer=opt, **CONFIGS["B"])
     s, _ = jlwpr.fit(s, X, Y)
     G, YT = cross_grid()
-    assert nmse(YT, np.asarray(jlwpr.predict(s, G))[:, 0]) < 0.2
+    assert nmse(YT, np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.2
     M = np.asarray(s.rfs.M[0])[np.asarray(s.rfs.active[0])]
     assert np.all(np.isfinite(M)) and not np.allclose(M, np.sqrt(50.0))
 
@@ -273,7 +286,7 @@ def test_bisquare_kernel_learns(stream):
     s = jlwpr.init(2, 1, capacity=128, kernel="bisquare", init_D=20.0, init_alpha=100.0, w_gen=0.2)
     s, _ = jlwpr.fit(s, X, Y)
     G, YT = cross_grid()
-    assert nmse(YT, np.asarray(jlwpr.predict(s, G))[:, 0]) < 0.15
+    assert nmse(YT, np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.15
 
 
 @pytest.mark.parametrize("rule", ["narrower", "wider"])
@@ -310,9 +323,10 @@ def _long_run(T: int):
     X = np.stack([np.sin(0.31 * t) + 0.3 * np.sin(1.7 * t), np.cos(0.23 * t) * np.sin(0.05 * t)], 1)
     Y = cross(X) + 0.05 * np.sin(13.0 * t)
     s = jlwpr.init(2, 1, capacity=256, active_size=32, **CONFIGS["B"])
-    counts = []
-    for k in range(0, T, 50_000):
-        s, yp = jlwpr.fit(s, X[k : k + 50_000], Y[k : k + 50_000])
+    counts = []  # the RF count after each tenth of the stream
+    step = T // 10
+    for k in range(0, T, step):
+        s, yp = jlwpr.fit(s, X[k : k + step], Y[k : k + step])
         assert np.all(np.isfinite(np.asarray(yp)))
         counts.append(int(jlwpr.num_rfs(s)[0]))
     leaves = jax.tree_util.tree_leaves(s.rfs)
@@ -320,10 +334,9 @@ def _long_run(T: int):
         np.all(np.isfinite(np.asarray(a))) for a in leaves if jnp.issubdtype(a.dtype, jnp.floating)
     )
     assert int(s.n_refused[0]) == 0 and counts[-1] < 200
-    if len(counts) > 4:
-        assert counts[-1] <= counts[len(counts) // 2] + 10  # the count saturates
+    assert counts[-1] <= counts[len(counts) // 2] + 10, counts  # the count saturates
     G = X[-2000:]
-    assert nmse(cross(G), np.asarray(jlwpr.predict(s, G))[:, 0]) < 0.05
+    assert nmse(cross(G), np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.05
 
 
 @pytest.mark.parametrize("active_size", [4, 32])
