@@ -95,7 +95,10 @@ def puma_stream(n: int, seed: int = 0, rate_hz: float = 100.0, n_sines: int = 4)
 
 
 def bench_cross(quick: bool):
-    """Config B of spec §7 (example_c/cross.c): 20k fresh points; 5 seeds (2 with --quick)."""
+    """Config B of docs/algorithm.md §7 (example_c/cross.c): 20k fresh points.
+
+    5 seeds (2 with --quick).
+    """
     seeds = range(2 if quick else 5)
     g = np.linspace(-1, 1, 41)
     G = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)

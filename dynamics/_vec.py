@@ -3,7 +3,7 @@
 The RNEA (`dynamics.rnea`) and the articulated-body algorithm (`dynamics.aba`) are written on
 scalars rather than on small matrices: under `jax.vmap` every operation is
 then an elementwise op on a batch, which XLA fuses well, whereas batched 3x3 products lower to slow
-small-matrix kernels on CPU (spec `puma560.md` section 3: 2.6 us against 8.5-21 us per Jacobian).
+small-matrix kernels on CPU (docs/robot.md §3: 2.6 us against 8.5-21 us per Jacobian).
 
 A scalar is either a JAX array (traced or not) or a Python float. Python floats come from robot
 parameters known at trace time (`constant`); products with an exact 0 or +-1 and sums with an

@@ -1,4 +1,4 @@
-"""Joint friction: viscous plus asymmetric Coulomb, joint side (spec `puma560.md` section 1).
+"""Joint friction: viscous plus asymmetric Coulomb, joint side (docs/robot.md §1).
 
 The constants are the robot's motor-side B and Tc seen through the gears (RTB's ``rne``); the
 other readings of the paper's eq. 9 (RTB's B and Tc taken as joint-side constants, or no

@@ -1,4 +1,4 @@
-"""Forward kinematics in standard DH form (spec `puma560.md` section 1)."""
+"""Forward kinematics in standard DH form (docs/robot.md §1)."""
 
 from __future__ import annotations
 

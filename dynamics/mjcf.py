@@ -1,6 +1,6 @@
 """The robot as a MuJoCo model: an MJCF generated from a `Robot`, compiled and patched exactly.
 
-The chain (spec `puma560.md` sections 2 and 4): body i's frame is DH frame i-1 turned by
+The chain (docs/robot.md §2 and §4): body i's frame is DH frame i-1 turned by
 Rz(offset_i), with a hinge about its z axis at its origin, so the body's moving frame is
 frame_{i-1} Rz(theta_i), theta_i = q_i + offset_i, and MuJoCo's ``qpos`` is exactly ``q``. Body i+1
 sits at ``Tz(d_i) Tx(a_i) Rx(alpha_i) Rz(offset_{i+1})`` in body i, i.e. ``pos = (a_i, 0, d_i)``,
@@ -164,7 +164,7 @@ def mj_model(robot: Robot, dt: float = 5e-4) -> mujoco.MjModel:
 
     Patches ``body_mass, body_ipos, body_iquat, body_inertia`` from `link_inertials`, clears
     ``body_sameframe`` (and ``body_simple``, ``dof_simplenum``), whose compile-time shortcuts go
-    stale after patching (spec `puma560.md` section 2: 3.8 N m error otherwise), then recomputes the
+    stale after patching (docs/robot.md §2: 3.8 N m error otherwise), then recomputes the
     derived constants with ``mj_setConst`` (MuJoCo 4 re-derives ``body_sameframe`` there from the
     patched frames, which is then correct).
 

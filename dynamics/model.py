@@ -14,7 +14,7 @@ from dynamics.robot import Robot, armature, check_joint_vector
 def inverse_dynamics(robot: Robot, q, qd, qdd) -> jax.Array:
     """tau = M(q) qdd + C(q, qd) qd + G(q) + tau_f(qd): RNEA + armature + friction, (n,).
 
-    Equals RTB's ``Puma560().rne(q, qd, qdd)`` (spec `puma560.md` section 1).
+    Equals RTB's ``Puma560().rne(q, qd, qdd)`` (docs/robot.md §1).
     """
     return rnea(robot, q, qd, qdd) + friction(robot, qd)
 

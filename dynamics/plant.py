@@ -1,7 +1,7 @@
 """Plants: the simulated robot as a pair of pure functions, ``init(q, qd) -> state`` and
 ``step(state, tau) -> state``, in the style of optax's ``GradientTransformation``.
 
-Two plants share the interface (spec `experiment.md` section 2, `puma560.md` section 4):
+Two plants share the interface (docs/experiment.md §2, docs/robot.md §4):
 
 - `native_plant`: classical RK4 on `dynamics.forward_dynamics` (RNEA model + armature + viscous
   and asymmetric Coulomb friction), which is evaluated in O(n) by the articulated-body algorithm

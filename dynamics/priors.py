@@ -1,6 +1,6 @@
 """Prior models of the inverse dynamics as functions of the learner's input x = (q, qd, qdd).
 
-These are the "known dynamics" of the paper (spec `experiment.md` section 3): pure JAX functions
+These are the "known dynamics" of the paper (docs/experiment.md §3): pure JAX functions
 x -> tau, (3n,) -> (n,), that the learner differentiates with `jax.jacfwd`/`jax.jacrev` to
 initialise its receptive fields from the first-order Taylor expansion (paper eq. 8): the
 prior a `jlwpr` learner takes.

@@ -2,7 +2,7 @@
 
 Every field is an array, so a batch of robots (for example a set of perturbed models) is a `Robot`
 whose leaves carry a leading batch axis and can be passed to `jax.vmap`. Conventions follow the
-Robotics Toolbox for Python (`roboticstoolbox.models.DH.Puma560`, spec `puma560.md` section 1).
+Robotics Toolbox for Python (`roboticstoolbox.models.DH.Puma560`, docs/robot.md §1).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def _deg(x):
 
 
 def puma560() -> Robot:
-    """The Puma 560 exactly as RTB's ``models.DH.Puma560()`` (spec `puma560.md` section 1).
+    """The Puma 560 exactly as RTB's ``models.DH.Puma560()`` (docs/robot.md §1).
 
     Parameters after Armstrong, Khatib and Burdick (1986) and Corke and Armstrong-Helouvry (1994),
     with the 26.45 in pedestal (d_1 = 0.67183 m). Needs ``jax_enable_x64`` for float64.
@@ -120,8 +120,8 @@ def friction_coefficients(robot: Robot) -> tuple[jax.Array, jax.Array, jax.Array
 
 
 FRICTION_READINGS = ("rtb", "eq9", "none")
-"""Readings of the paper's friction (eq. 9, tau_f = C_f sign(qd) + V_f qd; spec `experiment.md`
-section 2): ``rtb``, RTB's ``rne`` convention, the motor-side constants seen at the joint through
+"""Readings of the paper's friction (eq. 9, tau_f = C_f sign(qd) + V_f qd; docs/experiment.md
+§2): ``rtb``, RTB's ``rne`` convention, the motor-side constants seen at the joint through
 the gears (V_f = G^2 B, C_f = |G| Tc: 25 N m of Coulomb friction on joint 1); ``eq9``, eq. 9 read
 literally, RTB's B and Tc taken as joint-side constants as they stand (V_f = B, C_f = Tc, 60-80x
 smaller at the joint); ``none``, no friction."""
@@ -168,8 +168,8 @@ def perturb(
     """A model with errors in its dynamic parameters; kinematics (DH, COM positions) untouched.
 
     Either a systematic error, every link mass, inertia tensor, rotor inertia and friction constant
-    multiplied by ``scale`` (the experiment's default model is ``scale=1.1``, spec `experiment.md`
-    section 3), or a seeded random error: independent factors drawn uniformly from
+    multiplied by ``scale`` (the experiment's default model is ``scale=1.1``, docs/experiment.md
+    §3), or a seeded random error: independent factors drawn uniformly from
     ``[1 - spread, 1 + spread]``, one per link mass, per link inertia tensor (the whole tensor, so it
     stays a valid inertia), per rotor inertia, per viscous constant and per Coulomb constant (Tc+ and
     Tc- separately).

@@ -8,7 +8,7 @@ import numpy as np
 
 
 def rtb_puma(*, armature: bool = True, viscous: bool = True, coulomb: bool = True):
-    """RTB's Puma560 with the chosen terms switched off (spec puma560.md section 1 gotchas)."""
+    """RTB's Puma560 with the chosen terms switched off (docs/robot.md §1 gotchas)."""
     import roboticstoolbox as rtb
 
     p = rtb.models.DH.Puma560()

@@ -1,4 +1,4 @@
-"""The MJCF model and the two plants against `dynamics` (spec `puma560.md` sections 2 and 4).
+"""The MJCF model and the two plants against `dynamics` (docs/robot.md §2 and §4).
 
 Compiled objects are shared through module-scoped fixtures: one brax compile for the vmapped
 one-step rollout, one for the closed-loop comparison (dt and sys are traced, so halving dt reuses

@@ -1,4 +1,4 @@
-"""`dynamics` against the Robotics Toolbox and Pinocchio (spec puma560.md sections 1-2)."""
+"""`dynamics` against the Robotics Toolbox and Pinocchio (docs/robot.md §1–§2)."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def test_gravity_equals_rtb(robot, states):
 
 
 def test_gravity_reference_values(robot):
-    """Spec puma560.md section 1: gravity at qn and at qz."""
+    """docs/robot.md §1: gravity at qn and at qz."""
     qn = np.array([0, np.pi / 4, -np.pi, 0, np.pi / 4, 0])
     np.testing.assert_allclose(
         dynamics.gravity(robot, qn), [0, 31.64, 6.035, 0, 0.028, 0], atol=5e-3

@@ -1,4 +1,4 @@
-"""Shared data protocols of the LWPR tests (spec §7); no tests here."""
+"""Shared data protocols of the LWPR tests (docs/algorithm.md §7); no tests here."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import jlwpr
 
 
 def cross(X: np.ndarray) -> np.ndarray:
-    """The 2-D cross function of spec §7."""
+    """The 2-D cross function of docs/algorithm.md §7."""
     x1, x2 = X[..., 0], X[..., 1]
     return np.maximum.reduce(
         [np.exp(-10 * x1**2), np.exp(-50 * x2**2), 1.25 * np.exp(-5 * (x1**2 + x2**2))]
@@ -34,7 +34,7 @@ CONFIGS = {
 }
 CONFIGS["C"] = CONFIGS["A"]
 
-# spec §7: (nMSE mean, sd, #RF mean, sd)
+# docs/algorithm.md §7: (nMSE mean, sd, #RF mean, sd)
 REFERENCE = {
     "A": (0.037, 0.008, 39.6, 2.9),
     "B": (0.023, 0.002, 56.0, 2.8),

@@ -1,4 +1,4 @@
-"""CT baseline in the closed loop (spec `experiment.md` section 5)."""
+"""CT baseline in the closed loop (docs/experiment.md §5)."""
 
 import jax.numpy as jnp
 import numpy as np

@@ -39,7 +39,7 @@ def test_with_friction_against_the_constants():
     Tc = np.array([(0.395, -0.435), (0.126, -0.071), (0.132, -0.105), (11.2e-3, -16.9e-3),
                    (9.26e-3, -14.5e-3), (3.96e-3, -10.5e-3)])
     G = np.array([-62.6111, 107.815, -53.7063, 76.0364, 71.923, 76.686])
-    # rtb: today's robot, joint side G^2 B and |G| Tc (spec puma560.md section 1)
+    # rtb: today's robot, joint side G^2 B and |G| Tc (docs/robot.md §1)
     assert dynamics.with_friction(robot, "rtb") is robot
     vf, cp, cn = (np.asarray(a) for a in dynamics.friction_coefficients(robot))
     np.testing.assert_allclose(vf, G**2 * B, rtol=1e-15)

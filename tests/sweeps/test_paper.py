@@ -1,4 +1,7 @@
-"""The protocol, the report and the command line of the paper's experiment (spec section 6)."""
+"""The protocol, the report and the command line of the paper's experiment.
+
+The protocol is that of docs/experiment.md §6.
+"""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""The asterisk task and its IK (spec `experiment.md` section 4)."""
+"""The asterisk task and its IK (docs/experiment.md §4)."""
 
 import jax
 import numpy as np
