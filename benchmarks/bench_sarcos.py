@@ -1,10 +1,10 @@
-"""LWPR on real robot data: the SARCOS arm's inverse dynamics (issue 13's protocol).
+"""LWPR on real robot data: the SARCOS arm's inverse dynamics (protocol below; figures in docs/measurements.md).
 
 Usage::
 
     python benchmarks/bench_sarcos.py [--data PATH] [--passes 6] [--seeds 1] [--out FILE.json]
 
-The data is the 4,449-row SARCOS test file (``../shared/data/sarcos/README.md``): 21 inputs
+The data is the 4,449-row SARCOS test file (``docs/data.md``: where to get it): 21 inputs
 (q, q̇, q̈ of a 7-DOF arm) and 7 torques. Per seed s: a fixed random split (seed s) into 3,559
 training and 890 test rows, ``passes`` passes over the training rows (a new seeded permutation per
 pass) into one 7-output model ``init(21, 7, capacity=2048, init_D=0.5, w_gen=0.2, init_alpha=50,

@@ -1,7 +1,7 @@
 """Execute notebooks/sarcos.ipynb (kernel python3) on the SARCOS file; skipped without the file.
 
 The file is read from ``$JLWPR_SARCOS`` or ``../shared/data/sarcos/sarcos_inv_test.mat`` beside
-the repository, as the notebook does. Two passes over 3,559 rows with seven outputs take about
+the repository, as the notebook does (``docs/data.md``: where to get it). Two passes over 3,559 rows with seven outputs take about
 1.5-2 minutes on 2 CPU cores (mostly compiling), hence the integration marker (run with
 ``-m integration``).
 """
