@@ -77,18 +77,13 @@ def _env_int(name: str) -> int | None:
 
 
 def _init_Ds(text: str) -> list:
-    out = []
-    for item in (v.strip() for v in text.split(",")):
-        if not item:
-            continue
-        try:
-            vals = [float(v) for v in item.split(":")]
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(f"init_D values are numbers or q:qd:qdd, got {item!r}"
-                                             ) from err
-        if len(vals) not in (1, 3):
-            raise argparse.ArgumentTypeError(f"init_D {item!r}: one value or three (q:qd:qdd)")
-        out.append(vals[0] if len(vals) == 1 else tuple(vals))
+    """Comma-separated `sweeps.settings.InitD` values (``0.5`` or ``q:qd:qdd``)."""
+    from sweeps.settings import init_D_value
+
+    try:
+        out = [init_D_value(v.strip()) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
     if not out:
         raise argparse.ArgumentTypeError(f"expected at least one init_D value, got {text!r}")
     return out
@@ -161,7 +156,7 @@ def parse_args(argv=None):
 
 def configurations(args) -> list[dict]:
     """The configurations the arguments ask for."""
-    from sweeps.sweep import grid, random_search
+    from sweeps.sweep.space import grid, random_search
 
     priors = args.prior
     if args.random is not None:
@@ -199,10 +194,13 @@ def run(args) -> dict | None:
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    from sweeps import sweep_report as rep
     from sweeps.experiment import experiment
     from sweeps.settings import InputError, Settings
-    from sweeps.sweep import UNITS, best_row, protocol_task, run_sweep, sweep_lock
+    from sweeps.sweep import report as rep
+    from sweeps.sweep.results import sweep_lock
+    from sweeps.sweep.run import run_sweep
+    from sweeps.sweep.scoring import best_row
+    from sweeps.sweep.task import protocol_task
 
     t0 = time.time()
     overrides = {"friction": args.friction} if args.friction else None
@@ -229,7 +227,7 @@ def run(args) -> dict | None:
         if res.n_computed:
             summary["throughput"] = res.n_computed * sim_s / res.run_s
         summary = rep.write_results(args.out, res, settings, best, summary)
-    units = UNITS[task.kind]
+    units = task.units
     summary["markdown"] = rep.top_table(res.rows, task.stages, units)
     if not args.no_figures:
         for prior in dict.fromkeys(r["prior"] for r in res.rows):

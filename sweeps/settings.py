@@ -97,7 +97,8 @@ class Settings:
 
     def __post_init__(self):
         """Types and ranges of every field, without JAX (`check` adds the LWPR ranges); an
-        omega of None becomes the friction reading's calibrated default (`OMEGA_DEFAULTS`).
+        omega of None becomes the friction reading's calibrated default (`OMEGA_DEFAULTS`),
+        ``lwpr["init_D"]`` an `InitD`.
 
         Raises:
           InputError: naming the field, what it must be and what it got.
@@ -131,9 +132,10 @@ class Settings:
                                  f"{_shown(v)}")
         if "init_D" in self.lwpr:
             try:
-                expand_init_D(self.lwpr["init_D"])
+                init_D = init_D_value(self.lwpr["init_D"])
             except ValueError as err:
                 raise InputError(str(err)) from None
+            object.__setattr__(self, "lwpr", {**self.lwpr, "init_D": init_D})
 
     def check(self, source: str | None = None) -> Settings:
         """Also the LWPR hyperparameters' ranges (`jlwpr.make_params`); returns ``self``.
@@ -249,16 +251,44 @@ def normalisation(traj, tau_peak) -> tuple[np.ndarray, np.ndarray]:
     return norm_in, norm_out
 
 
-def expand_init_D(init_D, n: int = 6) -> np.ndarray:
-    """init_D as (3n,): a scalar, three per-block values (q, qd, qdd) or 3n values."""
-    d = np.asarray(init_D, dtype=np.float64)
+InitD = float | tuple[float, float, float]
+"""init_D in the experiment, from the command line to `lwpr_params`: one width for every input
+or one per block (q, qd, qdd), in the learner's normalised units; text ``0.5`` or ``2:50:0.5``
+(`init_D_label`), in JSON a number or a list of three."""
+
+
+def init_D_value(v) -> InitD:
+    """The `InitD` of a number, of three numbers or of their text (``"0.5"``, ``"2:50:0.5"``).
+
+    Raises:
+      ValueError: on anything else.
+    """
+    d = v
+    if isinstance(v, str):
+        try:
+            d = [float(x) for x in v.split(":")]
+        except ValueError:
+            raise ValueError(f"init_D values are numbers or q:qd:qdd, got {v!r}") from None
+        d = d[0] if len(d) == 1 else d
+    d = np.asarray(d, dtype=np.float64)
     if d.ndim == 0:
-        return np.full(3 * n, float(d))
+        return float(d)
     if d.shape == (3,):
-        return np.repeat(d, n)
-    if d.shape == (3 * n,):
-        return d
-    raise ValueError(f"init_D must be a scalar, 3 block values or {3 * n} values, got {d.shape}")
+        return tuple(float(x) for x in d)
+    raise ValueError(f"init_D must be a scalar, 3 block values (q, qd, qdd) or their text "
+                     f"q:qd:qdd, got {v!r}")
+
+
+def init_D_label(v: InitD) -> str:
+    """The text of an `InitD`: ``2:50:0.5`` for per-block values, ``0.5`` for a scalar."""
+    if isinstance(v, list | tuple):
+        return ":".join(f"{x:g}" for x in v)
+    return f"{v:g}"
+
+
+def expand_init_D(v: InitD, n: int = 6) -> np.ndarray:
+    """The learner's diagonal init_D, (3n,): each block's value repeated over its n joints."""
+    return np.repeat(np.broadcast_to(np.asarray(init_D_value(v)), (3,)), n)
 
 
 def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPRParams:

@@ -262,7 +262,7 @@ def test_results_file_of_unknown_settings_is_refused(tmp_path, monkeypatch, file
         replaced.append((os.path.dirname(src), os.path.basename(dst)))
         real_replace(src, dst)
 
-    monkeypatch.setattr(sw.os, "replace", spy)
+    monkeypatch.setattr(os, "replace", spy)
     if words is not None:
         with pytest.raises(InputError) as err:
             sw.open_results(str(tmp_path), META)

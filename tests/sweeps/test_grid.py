@@ -11,6 +11,7 @@ import pytest
 from sweeps import sweep as sw
 from sweeps.experiment import experiment
 from sweeps.settings import Settings
+from sweeps.sweep import task as sweep_task
 from tests.subprocess_run import ROOT, run_python
 
 STREAM = sw.Task(kind="stream", stages=("slow",), n_cycles=(("slow", 2), ("fast", 1)), steps=120,
@@ -28,7 +29,7 @@ def exp():
 @pytest.fixture(scope="module")
 def stream_sweep(exp, tmp_path_factory):
     traces = []
-    make = sw.make_run_one
+    make = sweep_task.make_run_one
 
     def counting(*a, **k):
         f = make(*a, **k)
@@ -41,7 +42,7 @@ def stream_sweep(exp, tmp_path_factory):
 
     out = str(tmp_path_factory.mktemp("stream"))
     mp = pytest.MonkeyPatch()
-    mp.setattr(sw, "make_run_one", counting)
+    mp.setattr(sweep_task, "make_run_one", counting)
     try:
         res = sw.run_sweep(exp, STREAM, CFGS, out, chunk=2, progress=False)
     finally:
@@ -163,7 +164,7 @@ def test_configurations_are_validated_before_tracing(exp, tmp_path):
 
 
 def test_best_configuration_file_is_accepted_by_paper(exp, stream_sweep):
-    from sweeps import sweep_report as rep
+    from sweeps.sweep import report as rep
 
     res, _, out = stream_sweep
     best = sw.best_row(res.rows)

@@ -1,4 +1,4 @@
-"""Outputs of a sweep: the results table (CSV, JSON), the best configuration, heatmaps, sensitivity.
+"""The files and figures of a finished sweep (`sweeps.grid` writes them to ``--out``).
 
 - ``sweep.csv``: one row per configuration, scalar columns (per-curve lists only in the JSON);
 - ``sweep.json``: the task, the base settings, timings, every row, the best and the default row;
@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from sweeps.report import _plt
-from sweeps.sweep import init_D_label, row_config, settings_for
+from sweeps.settings import init_D_label, init_D_value
+from sweeps.sweep.space import row_config, settings_for
 
 GRID_MAX = 10  #: at most this many distinct values per axis for a heatmap (else a scatter).
 
@@ -68,7 +69,11 @@ def write_results(out: str, result, base_settings, best: dict | None,
 def _axis_value(r: dict, axis: str) -> float:
     """A row's value on an axis (per-block init_D: the geometric mean of its three values)."""
     v = r[axis]
-    return float(np.exp(np.mean(np.log(v)))) if isinstance(v, list | tuple) else float(v)
+    return _geometric_mean(v) if isinstance(v, list | tuple) else float(v)
+
+
+def _geometric_mean(v) -> float:
+    return float(np.exp(np.mean(np.log(v))))
 
 
 def fig_heatmaps(path: str, rows: Sequence[dict], units: str, title: str = "") -> None:
@@ -131,8 +136,7 @@ def fig_heatmaps(path: str, rows: Sequence[dict], units: str, title: str = "") -
 
 
 def _d_sort(label: str) -> float:
-    vals = [float(v) for v in label.split(":")]
-    return float(np.exp(np.mean(np.log(vals))))
+    return _geometric_mean(init_D_value(label))
 
 
 def fig_sensitivity(path: str, rows: Sequence[dict], stages: Sequence[str], units: str,

@@ -1,0 +1,187 @@
+"""What every configuration of a sweep runs: the task, its recorded stream, ``run_one``.
+
+- ``loop``: the closed loop of the paper's protocol (spec `experiment.md` section 6,
+  `sweeps.protocol`), the slow asterisk for ``n_slow`` cycles then the fast one for ``n_fast``
+  cycles, learning throughout (or one stage alone, from a fresh learner). Error: RMS joint error
+  per cycle (deg).
+- ``stream``: the learner alone on a recorded stream, the samples ((q, qd, qdd_obs), u) of a CT
+  run of the same protocol: per sample an a-priori prediction (creating prior RFs, paper Fig. 1)
+  then an update. Error: nMSE of the a-priori torque prediction per cycle (the squared error's
+  mean over the cycle divided by the variance of the stage's torques, per joint).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import jlwpr
+from dynamics.priors import make_prior
+from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
+from sweeps.control import learner_input
+from sweeps.experiment import STAGES, Experiment
+from sweeps.protocol import DIVERGE_DEG, PROTOCOLS, run_cycles
+from sweeps.settings import init_lwpr
+from sweeps.sweep.space import Hyper
+
+TASKS = ("loop", "stream")
+UNITS = {"loop": "deg", "stream": "nMSE"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What every configuration of a sweep runs (static; hashable).
+
+    Attributes:
+      kind: ``"loop"`` or ``"stream"`` (module docstring).
+      stages: the stages run in order, a subset of ``("slow", "fast")``.
+      n_cycles: cycles per stage, e.g. ``(("slow", 3), ("fast", 5))``.
+      plant: ``"brax"`` or ``"native"``.
+      mode: ``"taylor"`` or ``"residual"``.
+      steps: if set, a "cycle" is only the first ``steps`` control steps (for tests).
+      diverge_at: error above which a configuration is flagged (deg for loop, nMSE for stream).
+    """
+
+    kind: str = "loop"
+    stages: tuple[str, ...] = STAGES
+    n_cycles: tuple[tuple[str, int], ...] = (("slow", 3), ("fast", 5))
+    plant: str = "brax"
+    mode: str = "taylor"
+    steps: int | None = None
+    diverge_at: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {self.kind!r}")
+        if not self.stages or any(s not in STAGES for s in self.stages):
+            raise ValueError(f"stages must be a non-empty subset of {STAGES}, got {self.stages}")
+        n = dict(self.n_cycles)
+        if any(n.get(s, 0) < 1 for s in self.stages):
+            raise ValueError(f"every stage needs >= 1 cycle, got {self.n_cycles}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+
+    @property
+    def limit(self) -> float:
+        """The divergence threshold (default: 30 deg for loop, 10 for stream nMSE)."""
+        if self.diverge_at is not None:
+            return float(self.diverge_at)
+        return DIVERGE_DEG if self.kind == "loop" else 10.0
+
+    @property
+    def units(self) -> str:
+        """The units of the task's error (`UNITS`)."""
+        return UNITS[self.kind]
+
+    def cycles(self, stage: str) -> int:
+        return dict(self.n_cycles)[stage]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["stages"], d["n_cycles"] = list(self.stages), dict(self.n_cycles)
+        return d
+
+
+def protocol_task(protocol: str = "quick", stage: str = "both", **kw) -> Task:
+    """A `Task` with the cycle counts of Table 1 of a `sweeps.protocol` protocol.
+
+    ``stage``: ``"both"`` (slow then fast, the paper's protocol), ``"slow"`` or ``"fast"``.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {tuple(PROTOCOLS)}, got {protocol!r}")
+    if stage not in ("both",) + STAGES:
+        raise ValueError(f"stage must be 'both', 'slow' or 'fast', got {stage!r}")
+    n_slow, n_fast = PROTOCOLS[protocol][0].n_cycles()
+    stages = STAGES if stage == "both" else (stage,)
+    return Task(stages=stages, n_cycles=(("slow", n_slow), ("fast", n_fast)), **kw)
+
+
+def stage_refs(exp: Experiment, task: Task) -> dict[str, Reference]:
+    """One cycle of each stage's reference (shortened to ``task.steps`` if set)."""
+    cut = slice(None) if task.steps is None else slice(0, task.steps)
+    return {s: Reference(*(a[cut] for a in exp.refs[s])) for s in task.stages}
+
+
+class Stream(NamedTuple):
+    """A recorded stream per stage: inputs (cycles, T, 18), targets (cycles, T, 6)."""
+
+    x: dict[str, jax.Array]
+    y: dict[str, jax.Array]
+
+
+def record_stream(exp: Experiment, task: Task) -> Stream:
+    """The samples ((q, qd, qdd_obs), u) of a CT run of the task's stages (one plant run)."""
+    refs = stage_refs(exp, task)
+    loop = make_closed_loop(exp.robot, LoopConfig(controller="ct", plant=task.plant))
+    st = loop.init(refs[task.stages[0]].q[0], jnp.zeros(exp.robot.n), None)
+    xs, ys = {}, {}
+    for s in task.stages:
+        n = task.cycles(s)
+        ref = Reference(*(jnp.tile(a, (n, 1)) for a in refs[s]))
+        st, log = loop.run(exp.model, exp.loop_params(), st, ref)
+        x = jax.vmap(learner_input)(log.q, log.qd, log.qdd)
+        xs[s] = x.reshape(n, -1, x.shape[-1])
+        ys[s] = log.u.reshape(n, -1, log.u.shape[-1])
+    return Stream(xs, ys)
+
+
+class Metrics(NamedTuple):
+    """What one configuration returns (stacked over configurations by the vmap)."""
+
+    curves: dict[str, jax.Array]  #: stage -> (cycles, joints) error per cycle.
+    rfs: jax.Array  #: (joints,) live RFs per output at the end.
+    refused: jax.Array  #: (joints,) RFs refused for lack of capacity.
+
+
+def make_run_one(exp: Experiment, task: Task, prior: str,
+                 stream: Stream | None = None) -> Callable[[Hyper], Metrics]:
+    """The pure function of one configuration's `Hyper` that the sweep vmaps."""
+    refs = stage_refs(exp, task)
+    n = exp.robot.n
+    if task.kind == "loop":
+        loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=prior,
+                                                      mode=task.mode, plant=task.plant))
+
+        def run_one(h: Hyper) -> Metrics:
+            lw = jlwpr.at_limits(init_lwpr(exp.settings, params=h.lwpr))
+            state = loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
+            params = LoopParams(gains=exp.gains, kappa=h.kappa)
+            curves = {}
+            for s in task.stages:
+                state, curves[s] = run_cycles(loop, exp.model, params, state, refs[s],
+                                              task.cycles(s))
+            return Metrics(curves, jlwpr.num_rfs(state.lwpr), state.lwpr.n_refused)
+
+        return run_one
+
+    if stream is None:
+        raise ValueError("a stream task needs the recorded stream (record_stream)")
+    var = {s: jnp.var(stream.y[s].reshape(-1, n), axis=0) for s in task.stages}
+    prior_fn = make_prior(exp.model, prior)
+
+    def run_one(h: Hyper) -> Metrics:
+        learner = jlwpr.with_prior(None, prior_fn, mode=task.mode)
+        lw = h.lwpr._replace(kappa=jnp.asarray(h.kappa, h.lwpr.kappa.dtype))
+        state = jlwpr.at_limits(init_lwpr(exp.settings, params=lw))
+
+        def sample(st, xy):
+            st, pred = learner.predict(st, xy[0])
+            yp = pred.mean
+            st, _ = learner.update(st, xy[0], xy[1])
+            return st, (yp - xy[1]) ** 2
+
+        def cycle(st, xy):
+            st, e2 = jax.lax.scan(sample, st, xy)
+            return st, jnp.mean(e2, axis=0)
+
+        curves = {}
+        for s in task.stages:
+            state, mse = jax.lax.scan(cycle, state, (stream.x[s], stream.y[s]))
+            curves[s] = mse / var[s]
+        return Metrics(curves, jlwpr.num_rfs(state), state.n_refused)
+
+    return run_one
