@@ -4,7 +4,7 @@ The true robot (the plant: RTB's Puma with the friction reading ``settings.frict
 `dynamics.with_friction`), the controller's model (`dynamics.perturb` by ``model_scale``, so the
 priors and CT carry the same reading with the same +10 % error on friction as on inertia), the
 slow and fast asterisk in joint space at 400 Hz, the learner's normalisation (from the slow task)
-and the PD gains. Shared by `sweeps.paper` and the sweeps (`sweeps.sweep`).
+and the PD gains. Shared by `sweeps.paper`, `sweeps.calibrate` and the sweeps (`sweeps.sweep`).
 """
 
 from __future__ import annotations
@@ -40,10 +40,9 @@ class Experiment(NamedTuple):
     norm_out: np.ndarray  #: (6,) learner output scaling.
     gains: Gains
 
-    def loop_params(self, kappa=None) -> LoopParams:
-        """The loop's numeric parameters (``kappa`` defaults to the settings')."""
-        k = self.settings.kappa if kappa is None else kappa
-        return LoopParams(gains=self.gains, kappa=jnp.asarray(k))
+    def loop_params(self) -> LoopParams:
+        """The loop's numeric parameters: the gains and the settings' kappa."""
+        return LoopParams(gains=self.gains, kappa=jnp.asarray(self.settings.kappa))
 
 
 def experiment(settings: Settings | None = None) -> Experiment:

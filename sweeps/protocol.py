@@ -9,8 +9,8 @@ paper does not say how its times align with cycles]. "initial" is cycle 0. CT ru
 each trajectory (no learning: its cycles are alike; the plant starts at rest on the reference).
 
 `run_stage` calls the jitted per-cycle scan from Python (for progress bars and to keep the logs);
-`run_protocol_pure` is the same computation as nested `lax.scan`s returning only the RMS curves,
-a pure function of (model, params, initial state) for `jax.vmap` over hyperparameters.
+`run_cycles` is the same computation as one `lax.scan` returning only the RMS curves, a pure
+function of (model, params, initial state) for `jax.vmap` over hyperparameters (`sweeps.sweep`).
 """
 
 from __future__ import annotations
@@ -161,23 +161,3 @@ def run_cycles(
         return s, jnp.sqrt(jnp.mean(e**2, axis=0))
 
     return jax.lax.scan(one, state, None, length=n)
-
-
-def run_protocol_pure(
-    loop: ClosedLoop,
-    model,
-    params: LoopParams,
-    state: LoopState,
-    ref_slow: Reference,
-    ref_fast: Reference,
-    n_slow: int,
-    n_fast: int,
-) -> tuple[LoopState, jax.Array, jax.Array]:
-    """The whole protocol as nested scans: (final state, RMS slow (n_slow, n), RMS fast (n_fast, n)).
-
-    Pure and traceable (``n_slow``, ``n_fast`` static): jit/vmap it over ``params`` or the
-    LWPR hyperparameters in ``state.lwpr.params``.
-    """
-    state, rs = run_cycles(loop, model, params, state, ref_slow, n_slow)
-    state, rf = run_cycles(loop, model, params, state, ref_fast, n_fast)
-    return state, rs, rf
