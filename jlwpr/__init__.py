@@ -3,11 +3,14 @@
 A faithful, functional re-implementation of the reference LWPR library (Klanke, Vijayakumar,
 Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005) with static
 shapes that grow with the model between compiled chunks, an exact candidate search for the
-active set and vmappable hyperparameters. See ``docs/lwpr_notes.md`` and ``docs/growth.md``.
+active set and vmappable hyperparameters. ``jlwpr.lwpr(n_in, n_out, **options)`` and
+``jlwpr.with_prior(learner, prior)`` return a `Learner` of pure functions; `init`, `update`,
+`fit` and `predict` are its plain functions at module level. See ``docs/lwpr_notes.md`` and ``docs/growth.md``.
 """
 
 from jlwpr._src.grow import at_limits, resize, run_growing
 from jlwpr._src.io import FORMAT_VERSION, load, save
+from jlwpr._src.learner import Learner, lwpr
 from jlwpr._src.metric import (
     LWPRRateState,
     dist_derivatives,
@@ -16,9 +19,9 @@ from jlwpr._src.metric import (
     scale_by_transient,
 )
 from jlwpr._src.parallel import fit_parallel, groups_for, merge_outputs, split_outputs
-from jlwpr._src.params import LWPRConfig, LWPRParams, make_config, make_params
-from jlwpr._src.predict import predict, predict_jacobian
-from jlwpr._src.prior import PriorLearner, create_from_prior, prior_learner
+from jlwpr._src.params import METRIC_OPTIMIZERS, LWPRConfig, LWPRParams, make_config, make_params
+from jlwpr._src.predict import Prediction, predict, predict_jacobian
+from jlwpr._src.prior import create_from_prior, with_prior
 from jlwpr._src.state import LWPRState, RFState, init, num_rfs
 from jlwpr._src.update import add_rf, fit, update
 
@@ -28,7 +31,9 @@ __all__ = [
     "LWPRParams",
     "LWPRRateState",
     "LWPRState",
-    "PriorLearner",
+    "Learner",
+    "METRIC_OPTIMIZERS",
+    "Prediction",
     "RFState",
     "add_rf",
     "at_limits",
@@ -39,13 +44,13 @@ __all__ = [
     "groups_for",
     "init",
     "load",
+    "lwpr",
     "make_config",
     "make_params",
     "merge_outputs",
     "num_rfs",
     "predict",
     "predict_jacobian",
-    "prior_learner",
     "reference_metric_optimizer",
     "resize",
     "run_growing",
@@ -54,4 +59,5 @@ __all__ = [
     "scale_by_transient",
     "split_outputs",
     "update",
+    "with_prior",
 ]

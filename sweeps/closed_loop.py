@@ -4,7 +4,7 @@ Each control step k (period ``dt_control``):
 
 1. read q, qd from the plant; x* = (q, qd, qdd_d);
 2. feed-forward: CT evaluates the prior model at x*; LWPR predicts at x* with
-   `jlwpr.prior_learner` (creating prior-initialised RFs where none is active, paper Fig. 1);
+   `jlwpr.with_prior` (creating prior-initialised RFs where none is active, paper Fig. 1);
 3. u = u_ff + K_p e + K_d e_dot, held (zero-order hold) for ``dt_control / dt_plant`` plant steps
    (an inner scan);
 4. learning: LWPR is updated with the observed sample (q, qd, qdd_obs) -> u. ``qdd_source="plant"``
@@ -159,9 +159,10 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
     def run(model: Robot, params: LoopParams, state: LoopState, ref: Reference):
         full = make_prior(model, "full")
         if cfg.controller == "lwpr":
-            learner = jlwpr.prior_learner(
-                make_prior(model, cfg.prior), mode=cfg.mode, kappa=params.kappa
-            )
+            learner = jlwpr.with_prior(None, make_prior(model, cfg.prior), mode=cfg.mode)
+            lw = state.lwpr
+            state = state._replace(lwpr=lw._replace(params=lw.params._replace(
+                kappa=jnp.asarray(params.kappa, lw.params.kappa.dtype))))
 
         def body(carry: LoopState, r):
             q_d, qd_d, qdd_d = r
@@ -171,7 +172,8 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
             if cfg.controller == "ct":
                 u_ff = full(x)
             else:
-                u_ff, lw = learner.predict(lw, x, cfg.cutoff)
+                lw, pred = learner.predict(lw, x, cutoff=cfg.cutoff)
+                u_ff = pred.mean
             u = u_ff + pd(params.gains, q_d, qd_d, q, qd)
             ps1 = plant.step(ps, u)
             if cfg.plant == "brax":

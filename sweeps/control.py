@@ -3,7 +3,7 @@
     u = u_ff(q, qd, qdd_d) + K_p (q_d - q) + K_d (qd_d - qd)
 
 - computed torque (CT): u_ff is the prior model (the perturbed full inverse dynamics);
-- LWPR: u_ff is the LWPR prediction at x* = (q, qd, qdd_d), made with `jlwpr.prior_learner` (an RF
+- LWPR: u_ff is the LWPR prediction at x* = (q, qd, qdd_d), made with `jlwpr.with_prior` (an RF
   initialised from the prior's Taylor model is created where none is active, paper Fig. 1), or in
   the residual mode prior(x*) + LWPR(x*).
 

@@ -49,7 +49,6 @@ def make_rf(
     beta0: jax.Array,
     n_reg: jax.Array | int,
     slope: jax.Array | None = None,
-    kappa: jax.Array | float | None = None,
     opt: Any = None,
 ) -> RFState:
     """A fresh RF holding a given local model (spec §3.3; spec §9 when ``slope`` is given).
@@ -72,7 +71,6 @@ def make_rf(
       beta0: intercept (normalised units).
       n_reg: number of PLS directions (ignored, = 1, with ``slope``).
       slope: optional (N,) gradient g of the given model (normalised units).
-      kappa: pseudo-count κ > 0 of the given model (required with ``slope``).
       opt: optional metric optimizer state (overrides the one built from ``alpha``).
 
     Returns:
@@ -121,7 +119,7 @@ def make_rf(
             ),
         )
     g = jnp.asarray(slope, dt)
-    kap = jnp.asarray(kappa, dt)
+    kap = params.kappa.astype(dt)
     gn = jnp.sqrt(jnp.sum(g * g))
     nz = gn > 0
     u = jnp.where(nz, g / jnp.where(nz, gn, 1.0), jax.nn.one_hot(0, N, dtype=dt))

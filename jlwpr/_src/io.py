@@ -14,7 +14,8 @@ import numpy as np
 from .params import make_config
 from .state import LWPRState, empty_search, empty_store, init
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
+_NEW_PARAMS = ("kappa", "metric_rate")  #: the hyperparameters files before format 4 lack
 _LIN_LEAF = 4  #: index of ``store.lin`` among the leaves (format 1 files lack it)
 _OWN = ("store", "params", "config")  #: the fields that are not counters
 
@@ -49,9 +50,6 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
 
     Raises:
       ValueError: if ``path`` is an existing directory.
-
-    A custom ``metric_optimizer`` (a Python callable) is not stored: the file records that one
-    was used, and :func:`load` then needs it again.
     """
     target = _target(path)
     cfg = state.config
@@ -60,7 +58,6 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
         format_version=FORMAT_VERSION,
         library="jlwpr",
         config=cfg.to_dict(),
-        custom_metric_optimizer=cfg.metric_optimizer is not None,
         dtype=str(jnp.result_type(state.params.w_gen)),
         n_leaves=len(leaves),
         fields=_field_leaves(state),
@@ -99,23 +96,24 @@ def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
         if not isinstance(meta, dict) or meta.get("library", "jlwpr") != "jlwpr":
             raise ValueError(f"{p!r} is not a jlwpr model file")
         version = meta.get("format_version")
-        if version not in (1, 2, FORMAT_VERSION):
+        if version not in (1, 2, 3, FORMAT_VERSION):
             raise ValueError(f"unsupported jlwpr file format {version}")
         leaves = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
     return meta, leaves
 
 
-def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
+def load(path: str | os.PathLike) -> LWPRState:
     """Read a model written by :func:`save`; ``load(save(s))`` is bit-identical to ``s``.
 
     Files of format 1 (before ``linear_cache``, whose store has no ``lin`` block) are read
     too, as models without the cache; so are files written before a counter was added to
     `LWPRState` (formats 1 and 2 by position, format 3 by field name): the missing counter
-    starts at zero.
+    starts at zero. Files before format 4 lack the hyperparameters ``kappa`` and
+    ``metric_rate``: they load with the defaults (κ = 1 was the only value such a model used
+    without `prior_learner`'s argument, which the file did not record either).
 
     Args:
       path: the ``.npz`` file.
-      metric_optimizer: the custom metric optimizer, if the model was saved with one.
 
     Returns:
       The model.
@@ -129,8 +127,9 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
     if version == 1:  # no store.lin block: a model without linear_cache, whose block is empty
         leaves.insert(_LIN_LEAF, np.zeros(leaves[0].shape[:-1] + (0,), leaves[0].dtype))
     c = dict(meta["config"])
-    if meta["custom_metric_optimizer"] and metric_optimizer is None:
-        raise ValueError("this model used a custom metric_optimizer: pass it to load()")
+    if meta.get("custom_metric_optimizer"):
+        raise ValueError("this model used a metric optimizer given as a Python callable, which "
+                         "files before format 4 did not store; it cannot be loaded")
     dtype = np.dtype(meta["dtype"])
     if dtype.itemsize == 8 and not jax.config.jax_enable_x64:
         raise ValueError(
@@ -141,10 +140,10 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
     if "reg_limit" not in c:  # written before sizes could grow: its sizes were fixed
         c.update(capacity_limit=c["capacity"], reg_limit=c["max_reg"],
                  active_limit=c["active_size"])
-    cfg = make_config(metric_optimizer=metric_optimizer, **c)
+    cfg = make_config(**c)
     # the counters' shapes from `init`, the store's from the saved config
     template = init(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only,
-                    metric_optimizer=metric_optimizer, dtype=dtype)
+                    metric_optimizer=cfg.metric_optimizer, dtype=dtype)
     template = template._replace(store=empty_store(cfg, template.params, dtype),
                                  search=empty_search(cfg, dtype), config=cfg)
     parts = _by_field(meta, leaves, template)
@@ -159,6 +158,9 @@ def load(path: str | os.PathLike, *, metric_optimizer: Any = None) -> LWPRState:
             batch = parts["n_data"][0].shape
             fill = np.asarray if name == "search" else np.zeros_like
             got = [np.broadcast_to(fill(t), batch + np.shape(t)) for t in t_leaves]
+        if name == "params" and len(got) == len(t_leaves) - len(_NEW_PARAMS):
+            batch = got[0].shape[: got[0].ndim - np.ndim(t_leaves[0])]
+            got = got + [np.broadcast_to(np.asarray(t), batch) for t in t_leaves[len(got):]]
         if len(got) != len(t_leaves):
             raise ValueError(f"file does not match the model structure (field {name})")
         for t, a in zip(t_leaves, got, strict=True):
@@ -178,6 +180,7 @@ def _by_field(meta: dict, leaves: list[np.ndarray], template: LWPRState) -> dict
     if fields is None:
         fields, left = [], len(leaves)
         for name, n in _field_leaves(template):
+            n -= len(_NEW_PARAMS) if name == "params" else 0
             # the search cache is newer than format 2, and derived: it starts invalid
             if name not in ("config", "search") and left > 0:
                 fields.append((name, n))

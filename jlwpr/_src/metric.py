@@ -1,15 +1,15 @@
 """Distance-metric learning: derivatives of the LWPR cost and the optax update rule (spec §3.2c).
 
 The metric step is a gradient step on the Cholesky factor M with per-element learning rates. It is
-expressed as an optax chain::
+expressed as an optax chain (``metric_optimizer="reference"``)::
 
     reference_metric_optimizer = chain(scale_by_transient(), scale_by_lwpr_rate(...))
 
 ``scale_by_transient`` multiplies the gradient by the transient multiplier T, and
 ``scale_by_lwpr_rate`` applies the per-element rates α (fixed, or adapted by IDBD, Sutton 1992)
 and the reference's one-sided ΔM safety rule. Both read the extra arguments ``transient=T`` and
-``curvature=∂²J/∂M²``, so any optax transformation (wrapped by ``optax.with_extra_args_support``)
-can replace the chain.
+``curvature=∂²J/∂M²``. A named optax optimizer (``metric_optimizer="adam"``, ...) can replace the
+chain; it runs after ``scale_by_transient`` at the traced rate ``metric_rate``.
 """
 
 from __future__ import annotations
@@ -147,12 +147,18 @@ def reference_metric_optimizer(
 
 
 def metric_optimizer_for(cfg: Any, params: Any) -> optax.GradientTransformationExtraArgs:
-    """The metric optimizer of a model: the reference chain or the user's ``metric_optimizer``."""
-    if cfg.metric_optimizer is None:
+    """The metric optimizer of a model, from its name (``cfg.metric_optimizer``).
+
+    ``"reference"`` is `reference_metric_optimizer` (rates ``init_alpha``, IDBD if ``cfg.meta``);
+    any other name is ``optax.<name>(metric_rate)`` after `scale_by_transient`, so the rate is a
+    traced hyperparameter that ``vmap`` can sweep.
+    """
+    if cfg.metric_optimizer == "reference":
         return reference_metric_optimizer(
             params.init_alpha, meta=cfg.meta, meta_rate=params.meta_rate
         )
-    return optax.with_extra_args_support(cfg.metric_optimizer(params))
+    step = getattr(optax, cfg.metric_optimizer)(params.metric_rate)
+    return optax.with_extra_args_support(optax.chain(scale_by_transient(), step))
 
 
 def is_reference_state(opt_state: Any) -> bool:

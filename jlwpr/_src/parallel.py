@@ -27,9 +27,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import grow
-from .params import check_input_array
+from .params import as_stream
 from .state import LWPRState, empty_search
-from .update import _check_xy, _fit_chunk, fit
+from .update import _fit_chunk, fit
 
 _WHOLE = ("store", "params", "n_data", "n_skipped", "search", "config")  #: not per-output counters
 
@@ -145,22 +145,11 @@ def fit_parallel(
     """
     _check_unbatched(state)
     cfg = state.config
-    check_input_array("X", X)
-    check_input_array("Y", Y)
-    X, Y = jnp.asarray(X), jnp.asarray(Y)
-    if Y.ndim == 1:
-        Y = Y[:, None]
-    if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
-        raise ValueError(
-            f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape}, {Y.shape}"
-        )
-    _check_xy(cfg, X[0], Y[0])
+    X, Y = as_stream(cfg, X, Y, state.params.w_gen.dtype)
     devices = tuple(jax.devices() if devices is None else devices)
     groups = groups_for(cfg.n_out, len(devices))
     if groups == 1:
         return fit(state, X, Y, chunk=chunk)
-    dt = state.params.w_gen.dtype
-    X, Y = X.astype(dt), Y.astype(dt)
     # a sample non-finite anywhere is skipped by every group, as by the whole model
     ok = jnp.all(jnp.isfinite(X), 1) & jnp.all(jnp.isfinite(Y), 1)
     X = jnp.where(ok[:, None], X, jnp.nan)

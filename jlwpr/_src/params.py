@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -33,8 +32,10 @@ class LWPRConfig:
       active_size: size of the static active set (top-k of the activations) that an update
         or a prediction visits; RFs beyond the ``active_size`` most active ones are ignored.
       prune: ``"narrower"`` (doc/Matlab rule, default) or ``"wider"`` (the C library's rule).
-      metric_optimizer: ``None`` for the reference rule, or a callable
-        ``params -> optax.GradientTransformation`` that replaces it (spec §3.2c).
+      metric_optimizer: ``"reference"`` (the reference's rule, default) or the name of an
+        optax optimizer in `METRIC_OPTIMIZERS`, run at the rate ``metric_rate`` of
+        :class:`LWPRParams` after the transient scaling (spec §3.2c; `jlwpr._src.metric`). A
+        name, not a callable: it hashes by value and a saved model records it.
       linear_cache: keep each RF's prediction as a linear model (``rf.lin``), so that a
         prediction without confidence is one pass over all slots. It pays where every step
         predicts over all RFs (cutoff 0, the closed loop) and costs the updates a little.
@@ -62,7 +63,7 @@ class LWPRConfig:
     kernel: str = "gaussian"
     active_size: int = 64
     prune: str = "narrower"
-    metric_optimizer: Callable[..., Any] | None = None
+    metric_optimizer: str = "reference"
     linear_cache: bool = False
     capacity_limit: int | None = None
     reg_limit: int = 0
@@ -95,10 +96,8 @@ class LWPRConfig:
         return (self.n_in,) if self.diag_only else (self.n_in, self.n_in)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable fields (without ``metric_optimizer``)."""
-        d = dataclasses.asdict(self)
-        d.pop("metric_optimizer")
-        return d
+        """The fields as a JSON-serialisable dict."""
+        return dataclasses.asdict(self)
 
 
 jax.tree_util.register_static(LWPRConfig)
@@ -124,6 +123,8 @@ class LWPRParams(NamedTuple):
     add_threshold: jax.Array  #: ratio test for adding a PLS direction, scalar.
     norm_in: jax.Array  #: input scaling, (N,).
     norm_out: jax.Array  #: output scaling, (n_out,).
+    kappa: jax.Array  #: pseudo-count κ of a model given to a new RF (prior, `add_rf`), scalar.
+    metric_rate: jax.Array  #: learning rate of a named optax metric optimizer, scalar.
 
 
 DEFAULTS: dict[str, Any] = dict(
@@ -140,7 +141,13 @@ DEFAULTS: dict[str, Any] = dict(
     add_threshold=0.5,
     norm_in=1.0,
     norm_out=1.0,
+    kappa=1.0,
+    metric_rate=0.01,
 )
+
+#: optax optimizers (first argument: the learning rate) that may replace the reference's
+#: metric rule by name (``metric_optimizer``).
+METRIC_OPTIMIZERS = ("reference", "sgd", "adam", "adabelief", "adagrad", "rmsprop", "yogi")
 
 
 def _is_tracer(x: Any) -> bool:
@@ -189,6 +196,42 @@ def check_input_array(name: str, x: Any) -> None:
         raise ValueError(f"{name} must be real, got complex data (dtype {dt})")
     if dt.kind not in "biuf" and not jnp.issubdtype(dt, jnp.floating):
         raise ValueError(f"{name} must be a real numeric array, got dtype {dt}")
+
+
+def as_input(cfg: LWPRConfig, x: Any, dtype: Any) -> jax.Array:
+    """One raw input x as a (n_in,) array of the state's dtype, or ValueError."""
+    check_input_array("x", x)
+    x = jnp.asarray(x, dtype)
+    if x.shape != (cfg.n_in,):
+        raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
+    return x
+
+
+def as_sample(cfg: LWPRConfig, x: Any, y: Any, dtype: Any) -> tuple[jax.Array, jax.Array]:
+    """One sample as arrays x (n_in,), y (n_out,) (a scalar y for n_out = 1), or ValueError."""
+    x = as_input(cfg, x, dtype)
+    check_input_array("y", y)
+    y = jnp.asarray(y, dtype)
+    if y.ndim == 0 and cfg.n_out == 1:
+        y = y[None]
+    if y.shape != (cfg.n_out,):
+        raise ValueError(f"y must have shape ({cfg.n_out},), got {y.shape}")
+    return x, y
+
+
+def as_stream(cfg: LWPRConfig, X: Any, Y: Any, dtype: Any) -> tuple[jax.Array, jax.Array]:
+    """A stream as arrays X (T, n_in), Y (T, n_out) (Y (T,) for n_out = 1), or ValueError."""
+    check_input_array("X", X)
+    check_input_array("Y", Y)
+    X, Y = jnp.asarray(X, dtype), jnp.asarray(Y, dtype)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    if X.ndim != 2 or X.shape[1:] != (cfg.n_in,) or Y.shape != (X.shape[0], cfg.n_out):
+        raise ValueError(
+            f"X must have shape (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got shapes {X.shape} "
+            f"and {Y.shape}"
+        )
+    return X, Y
 
 
 def _real(name: str, v: Any) -> np.ndarray:
@@ -291,7 +334,9 @@ def make_params(
       **hyper: any of ``init_D`` (scalar, (N,) or SPD (N, N)), ``init_alpha``, ``penalty``,
         ``w_gen``, ``w_prune``, ``meta_rate``, ``init_lambda``, ``final_lambda``, ``tau_lambda``,
         ``init_S2``, ``add_threshold``, ``norm_in`` (scalar or (N,)), ``norm_out`` (scalar or
-        (n_out,)). Defaults are the reference's (``lwpr_init_model``).
+        (n_out,)), ``kappa`` (> 0, the pseudo-count of a given model) and ``metric_rate``
+        (> 0, the rate of a named metric optimizer). Defaults are the reference's
+        (``lwpr_init_model``).
 
     Returns:
       The validated parameters.
@@ -318,6 +363,8 @@ def make_params(
         tau_lambda=_scalar("tau_lambda", h["tau_lambda"], 0.0, 1.0, False, False),
         init_S2=_scalar("init_S2", h["init_S2"], 0.0, math.inf, True, True),
         add_threshold=_scalar("add_threshold", h["add_threshold"], 0.0, math.inf, True, True),
+        kappa=_scalar("kappa", h["kappa"], 0.0, math.inf, True, True),
+        metric_rate=_scalar("metric_rate", h["metric_rate"], 0.0, math.inf, True, True),
     )
     norm_in = _positive_vector("norm_in", h["norm_in"], n_in)
     norm_out = _positive_vector("norm_out", h["norm_out"], n_out)
@@ -373,7 +420,7 @@ def make_config(
     kernel: str = "gaussian",
     active_size: int = 64,
     prune: str = "narrower",
-    metric_optimizer: Callable[..., Any] | None = None,
+    metric_optimizer: str = "reference",
     linear_cache: bool = False,
     capacity_limit: int | None = None,
     reg_limit: int | None = None,
@@ -404,8 +451,10 @@ def make_config(
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     if prune not in PRUNE_RULES:
         raise ValueError(f"prune must be one of {PRUNE_RULES}, got {prune!r}")
-    if metric_optimizer is not None and not callable(metric_optimizer):
-        raise ValueError("metric_optimizer must be None or a callable params -> optax transform")
+    if metric_optimizer not in METRIC_OPTIMIZERS:
+        raise ValueError(
+            f"metric_optimizer must be one of {METRIC_OPTIMIZERS}, got {metric_optimizer!r}"
+        )
     reg_limit = n_in if reg_limit is None else _int("max_reg", reg_limit, 1)
     if reg_limit > n_in:
         raise ValueError(f"max_reg must be <= n_in = {n_in}, got {reg_limit}")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -212,7 +212,8 @@ def predict_store(
     return yp, cf, w_max
 
 
-def _predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf: bool = True):
+def predict_one(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf: bool = True):
+    """(ŷ, conf, w_max) of one raw query x in raw units (conf None without ``conf``)."""
     cfg, p = state.config, state.params
     dt = p.w_gen.dtype
     x = jnp.asarray(x, dt)
@@ -228,8 +229,16 @@ BLOCK = 256  #: queries per compiled call of a batched `predict`.
 def _predict_batch(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf: bool):
     """(yp, conf, w_max) of the (B, n_in) queries ``x``, one after the other (``lax.map``:
     memory O(capacity) whatever B; with ``conf`` each query keeps its active-set branch)."""
-    fn = functools.partial(_predict_one, state, cutoff=cutoff, dense=dense, conf=conf)
+    fn = functools.partial(predict_one, state, cutoff=cutoff, dense=dense, conf=conf)
     return jax.lax.map(fn, x) if x.ndim == 2 else fn(x)
+
+
+class Prediction(NamedTuple):
+    """What every prediction returns (spec §4); leaves of shape (..., n_out), raw units."""
+
+    mean: jax.Array  #: ŷ = Σ w ŷ_k / Σ w over the trustworthy RFs with w > cutoff (0 if none).
+    conf: jax.Array | None  #: confidence bound; None where it was not asked for.
+    w_max: jax.Array  #: the largest activation of any RF of the output.
 
 
 def predict(
@@ -239,30 +248,27 @@ def predict(
     cutoff: float | jax.Array = 0.001,
     conf: bool = False,
     dense: bool = False,
-    return_max_w: bool = False,
-) -> Any:
+) -> Prediction:
     """Predict at x (``lwpr_predict``, spec §4); x of shape (n_in,) or batched (B, n_in).
 
     Args:
       state: the model.
       x: (n_in,) or (B, n_in) raw inputs. For many queries pass the batch: called eagerly, it
         runs in compiled blocks of ``BLOCK`` queries (fewer: the next power of two; the last
-        block padded), so it compiles at most log₂(BLOCK) + 1 shapes whatever B, and each block maps its queries one after the other, in memory
-        O(capacity). Do not ``jax.vmap`` the single-query call over a large batch: vmap
-        evaluates every query's pass over all slots at once (10,000 queries × 9,000 slots
-        asked for 59 GB).
+        block padded), so it compiles at most log₂(BLOCK) + 1 shapes whatever B, and each
+        block maps its queries one after the other, in memory O(capacity). Do not
+        ``jax.vmap`` the single-query call over a large batch: vmap evaluates every query's
+        pass over all slots at once (10,000 queries × 9,000 slots asked for 59 GB).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
-      conf: also return the confidence bounds (spec §4). Without them, a model with
+      conf: also compute the confidence bounds (spec §4). Without them, a model with
         ``linear_cache`` predicts in one pass over the linear models of all K_max RFs.
       dense: always visit all K_max RFs on the PLS path (otherwise an active set of
         ``active_size`` RFs, with an automatic fallback to all RFs when more than that have
         w > cutoff).
-      return_max_w: also return w_max per output.
 
     Returns:
-      yp of shape (..., n_out); with ``conf`` a tuple (yp, conf); with ``return_max_w`` the
-      max activation (..., n_out) is appended. Far from the data yp = 0 and conf = 1e20
-      (times norm_out), as in the reference.
+      A :class:`Prediction`. Far from the data the mean is 0 and conf 1e20 (times norm_out),
+      as in the reference.
     """
     cfg = state.config
     check_input_array("x", x)
@@ -270,22 +276,16 @@ def predict(
     if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
         raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")
     if x.ndim == 1 or x.shape[0] == 0 or grow.is_traced(state, x, cutoff):
-        yp, cf, wm = _predict_batch(state, x, cutoff, dense, conf)
-    else:
-        B = x.shape[0]
-        size = min(BLOCK, 1 << (B - 1).bit_length())  # a power of two up to BLOCK
-        pad = -B % size
-        xs = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, cfg.n_in))]) if pad else x
-        parts = [_predict_batch(state, xs[i : i + size], cutoff, dense, conf)
-                 for i in range(0, B + pad, size)]
-        yp, cf, wm = (None if parts[0][k] is None else jnp.concatenate([p[k] for p in parts])[:B]
-                      for k in range(3))
-    out = (yp,)
-    if conf:
-        out += (cf,)
-    if return_max_w:
-        out += (wm,)
-    return out[0] if len(out) == 1 else out
+        return Prediction(*_predict_batch(state, x, cutoff, dense, conf))
+    B = x.shape[0]
+    size = min(BLOCK, 1 << (B - 1).bit_length())  # a power of two up to BLOCK
+    pad = -B % size
+    xs = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, cfg.n_in))]) if pad else x
+    parts = [_predict_batch(state, xs[i : i + size], cutoff, dense, conf)
+             for i in range(0, B + pad, size)]
+    yp, cf, wm = (None if parts[0][k] is None else jnp.concatenate([p[k] for p in parts])[:B]
+                  for k in range(3))
+    return Prediction(yp, cf, wm)
 
 
 @jax.jit
@@ -306,7 +306,7 @@ def predict_jacobian(
     """
 
     def f(xx: jax.Array) -> jax.Array:
-        return _predict_one(state, xx, cutoff, False, conf=False)[0]
+        return predict_one(state, xx, cutoff, False, conf=False)[0]
 
     x = jnp.asarray(x, state.params.w_gen.dtype)
     return f(x), jax.jacfwd(f)(x)

@@ -13,39 +13,22 @@ y − f̂(x); predictions are f̂(x) + LWPR(x).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import add_prune, grow, kernels
 from . import search as search_lib
-from .params import check_input_array
-from .predict import _predict_one, predict_store, slot_sums, weighted_mean
+from .learner import Learner
+from .params import as_input, as_sample, as_stream
+from .predict import Prediction, predict_one, predict_store, slot_sums, weighted_mean
 from .state import LWPRState, store_distances
 from .update import update_impl
 
 Prior = Callable[[jax.Array], jax.Array]
 MODES = ("taylor", "residual")
 JACOBIANS = {"jacfwd": jax.jacfwd, "jacrev": jax.jacrev}
-
-
-class PriorLearner(NamedTuple):
-    """LWPR with a prior, as pure functions over an `LWPRState` (cf. optax's transformations).
-
-    ``predict(state, x, cutoff=0.0) -> (y, state)``, ``update(state, x, y) -> (state, yp)`` and
-    ``fit(state, X, Y) -> (state, Yp)``; all jitted, all per output independently. Called
-    eagerly, the model grows as with `jlwpr.update` and `jlwpr.fit` (``fit`` in chunks); inside
-    ``jit`` it keeps its sizes. They compile once per prior function (it is static) and size;
-    the state and kappa are traced.
-    """
-
-    predict: Callable[..., tuple[jax.Array, LWPRState]]
-    update: Callable[..., tuple[LWPRState, jax.Array]]
-    fit: Callable[..., tuple[LWPRState, jax.Array]]
-    prior: Prior | None
-    mode: str
 
 
 def _prior_value(prior: Prior, x: jax.Array, n_out: int) -> jax.Array:
@@ -59,7 +42,6 @@ def create_from_prior(
     state: LWPRState,
     x: jax.Array,
     prior: Prior,
-    kappa: jax.Array | float,
     jacobian: str = "jacfwd",
     allow: jax.Array | bool = True,
 ) -> LWPRState:
@@ -73,9 +55,10 @@ def create_from_prior(
     in ``n_rejected`` (it would make every later prediction of its output NaN).
 
     Args:
-      state: the model; x: (n_in,) raw input; prior: x -> y, (n_in,) -> (n_out,).
-      kappa: pseudo-count of the prior's model (> 0): the RF's statistics are seeded as if κ
-        samples at weight 1 had produced it, so a real sample moves it by about 1/(κ + 1).
+      state: the model; its ``params.kappa`` is the prior's pseudo-count κ > 0: the RF's
+        statistics are seeded as if κ samples at weight 1 had produced it, so a real sample
+        moves it by about 1/(κ + 1).
+      x: (n_in,) raw input; prior: x -> y, (n_in,) -> (n_out,).
       jacobian: ``"jacfwd"`` or ``"jacrev"`` (static).
       allow: create only where this is true (e.g. the sample is finite).
 
@@ -84,10 +67,10 @@ def create_from_prior(
     """
     xn = x / state.params.norm_in
     qmin = jnp.min(store_distances(state.config, state.store, xn), axis=1)
-    return _create(state, x, xn, qmin, prior, kappa, jacobian, allow)[0]
+    return _create(state, x, xn, qmin, prior, jacobian, allow)[0]
 
 
-def _create(state, x, xn, qmin, prior, kappa, jacobian, allow):
+def _create(state, x, xn, qmin, prior, jacobian, allow):
     """`create_from_prior` given each output's smallest distance ``qmin`` (n_out,) at x̂ = ``xn``.
 
     w_max = w(q_min) (w is decreasing in q). Returns (state', new, b): the (n_out, K) mask of the
@@ -109,10 +92,9 @@ def _create(state, x, xn, qmin, prior, kappa, jacobian, allow):
     value, jac = jax.lax.cond(jnp.any(do), taylor, skip, x)
     b = value / p.norm_out
     g = jac * p.norm_in[None, :] / p.norm_out[:, None]
-    kappa = jnp.asarray(kappa, x.dtype)
     rfs = jax.vmap(
         lambda bb, gg: add_prune.make_rf(
-            cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg, kappa=kappa
+            cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg
         )
     )(b, g)
     active = state.rfs.active
@@ -125,44 +107,38 @@ def _create(state, x, xn, qmin, prior, kappa, jacobian, allow):
     return state, new, b
 
 
-def _as_input(state: LWPRState, x: Any) -> jax.Array:
-    cfg = state.config
-    check_input_array("x", x)
-    x = jnp.asarray(x, state.params.w_gen.dtype)
-    if x.shape != (cfg.n_in,):
-        raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
-    return x
-
-
-def prior_learner(
+def with_prior(
+    learner: Learner | None,
     prior: Prior | None,
     *,
     mode: str = "taylor",
-    kappa: jax.Array | float = 1.0,
     jacobian: str = "jacfwd",
-) -> PriorLearner:
-    """LWPR that starts from a prior model f̂ (paper eq. 8, Fig. 1), or learns its residual.
+) -> Learner:
+    """The learner, started from a prior model f̂ (paper eq. 8, Fig. 1) or learning its residual.
 
     ``mode="taylor"`` (the paper): ``predict`` creates, per output where no RF has w > w_gen,
-    an RF at x holding f̂'s first-order Taylor model, then predicts as LWPR (spec §4), returning
-    the new state. ``update`` creates such an RF for a training sample that would create one
-    (instead of the reference's ŷ/template rule), then updates as usual; unlike the reference,
-    the creating sample then also trains the new RF (at weight 1 against the prior's κ).
+    an RF at x holding f̂'s first-order Taylor model (seeded with κ = ``params.kappa``
+    pseudo-samples), then predicts as LWPR (spec §4), returning the new state. ``update``
+    creates such an RF for a training sample that would create one (instead of the reference's
+    ŷ/template rule), then updates as usual; unlike the reference, the creating sample then
+    also trains the new RF (at weight 1 against the prior's κ).
 
     ``mode="residual"``: LWPR learns y − f̂(x) with the standard rules; ``predict`` returns
     f̂(x) + LWPR(x) and leaves the state unchanged.
 
-    ``prior=None`` gives plain LWPR behind the same interface.
+    ``prior=None`` gives plain LWPR with this learner's default cutoff (0).
 
     Args:
+      learner: the LWPR learner (`jlwpr.lwpr`), whose ``init`` the result keeps; None where
+        the models come from elsewhere (e.g. built outside a traced function that builds the
+        learner from a traced prior): the result's ``init`` then refuses.
       prior: a pure JAX function x -> y, (n_in,) -> (n_out,), or None.
       mode: ``"taylor"`` or ``"residual"``.
-      kappa: the prior's strength in pseudo-samples (> 0; taylor mode). May be a traced value
-        when the learner is built inside a transformed function (e.g. under ``jax.vmap``).
       jacobian: ``"jacfwd"`` (default) or ``"jacrev"`` for the Taylor slope.
 
     Returns:
-      A :class:`PriorLearner` of jitted pure functions.
+      A :class:`Learner` whose ``predict(state, x, *, cutoff=0.0, conf=False)`` takes one
+      query (n_in,). Its functions compile once per prior function (it is static) and size.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -170,65 +146,69 @@ def prior_learner(
         raise ValueError(f"jacobian must be one of {tuple(JACOBIANS)}, got {jacobian!r}")
     if prior is not None and not callable(prior):
         raise ValueError("prior must be a callable x -> y or None")
-    if not isinstance(kappa, jax.core.Tracer):
-        k = np.asarray(kappa)
-        if k.ndim != 0 or not np.isfinite(k) or float(k) <= 0:
-            raise ValueError(f"kappa must be a positive finite scalar, got {kappa}")
-
     static = dict(prior=prior, mode=mode, jacobian=jacobian)
 
-    def predict(state: LWPRState, x: Any, cutoff: Any = 0.0) -> tuple[jax.Array, LWPRState]:
-        if grow.is_traced(state, x, cutoff, kappa):
-            return _predict(state, x, cutoff, kappa, **static)
-        state, y = grow.run_growing(lambda s: _predict(s, x, cutoff, kappa, **static)[::-1], state)
-        return y, state
+    def predict(state: LWPRState, x: Any, *, cutoff: Any = 0.0, conf: bool = False):
+        def run(s):
+            return _predict(s, x, cutoff, conf=conf, **static)
+
+        return run(state) if grow.is_traced(state, x, cutoff) else grow.run_growing(run, state)
 
     def update(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]:
-        if grow.is_traced(state, x, y, kappa):
-            return _update(state, x, y, kappa, **static)
-        return grow.run_growing(lambda s: _update(s, x, y, kappa, **static), state)
+        def run(s):
+            return _update(s, x, y, **static)
+
+        return run(state) if grow.is_traced(state, x, y) else grow.run_growing(run, state)
 
     def fit(state: LWPRState, X: Any, Y: Any, *, chunk: int = grow.DEFAULT_CHUNK):
-        return _fit(state, X, Y, kappa, chunk=chunk, **static)
+        return _fit(state, X, Y, chunk=chunk, **static)
 
-    return PriorLearner(predict=predict, update=update, fit=fit, prior=prior, mode=mode)
+    def no_init(*args: Any, **kwargs: Any) -> LWPRState:
+        raise ValueError("this learner was built without a base learner: "
+                         "use with_prior(jlwpr.lwpr(...), prior) to initialise models")
+
+    init = no_init if learner is None else learner.init
+    return Learner(init=init, update=update, fit=fit, predict=predict)
 
 
-# The prior, the mode and the Jacobian are static (one compilation per prior function); kappa and
-# everything in the state are traced, so learners that differ only in them share a compilation.
-_STATIC = ("prior", "mode", "jacobian")
+# The prior, the mode and the Jacobian are static (one compilation per prior function); the
+# state, with its hyperparameters (κ among them), is traced.
+_STATIC = ("prior", "mode", "jacobian", "conf")
 
 
-def _predict_impl(state, x, cutoff, kappa, *, prior, mode, jacobian):
-    x = _as_input(state, x)
+def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf):
+    x = as_input(state.config, x, state.params.w_gen.dtype)
     if prior is None or mode == "residual":
-        y = _predict_one(state, x, cutoff, False, conf=False)[0]
+        y, cf, w_max = predict_one(state, x, cutoff, False, conf=conf)
         if prior is not None:
             y = y + _prior_value(prior, x, state.config.n_out)
-        return y, state
+        return state, Prediction(y, cf, w_max)
     cfg, p = state.config, state.params
     xn = x / p.norm_in
     allow = jnp.all(jnp.isfinite(x))
-    if not cfg.linear_cache:
+    if conf or not cfg.linear_cache:
         # one distance pass serves the creation check and the prediction
         q = store_distances(cfg, state.store, xn)
-        state, new, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, kappa, jacobian, allow)
+        state, new, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian, allow)
         q = jnp.where(new, jnp.zeros((), q.dtype), q)
-        return predict_store(cfg, state.store, xn, cutoff, False, True, q)[0] * p.norm_out, state
+        y, cf, w_max = predict_store(cfg, state.store, xn, cutoff, False, True, q)
+        return state, Prediction(y * p.norm_out, cf * p.norm_out if conf else None, w_max)
     # one pass over all slots' linear models serves the creation check and the prediction; a
     # new RF adds weight 1 and its intercept to its output's sums (spec §4, paper Fig. 1)
     qmin, sw, swy = slot_sums(cfg, state.store, xn, cutoff)
-    state, new, b = _create(state, x, xn, qmin, prior, kappa, jacobian, allow)
-    add = jnp.any(new, axis=1) & (cutoff < 1.0)
+    state, new, b = _create(state, x, xn, qmin, prior, jacobian, allow)
+    made = jnp.any(new, axis=1)
+    add = made & (cutoff < 1.0)
     sw = sw + add
     swy = swy + jnp.where(add, b, 0.0)
-    return weighted_mean(sw, swy) * p.norm_out, state
+    ok = jnp.isfinite(qmin)
+    w = jnp.where(ok, kernels.kernel(jnp.where(ok, qmin, 0.0), cfg.kernel)[0], 0.0)
+    return state, Prediction(weighted_mean(sw, swy) * p.norm_out, None,
+                             jnp.where(made, jnp.ones((), w.dtype), w))
 
 
-def _update_impl(state, x, y, kappa, valid=True, *, prior, mode, jacobian):
-    x = _as_input(state, x)
-    check_input_array("y", y)
-    y = jnp.asarray(y, x.dtype).reshape(state.config.n_out)
+def _update_impl(state, x, y, valid=True, *, prior, mode, jacobian):
+    x, y = as_sample(state.config, x, y, state.params.w_gen.dtype)
     if prior is None:
         return update_impl(state, x, y, valid=valid)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
@@ -238,7 +218,7 @@ def _update_impl(state, x, y, kappa, valid=True, *, prior, mode, jacobian):
         xn = jnp.where(finite, x, 0.0) / state.params.norm_in
         q = store_distances(state.config, state.store, xn)
         state, new, _ = _create(state, x, x / state.params.norm_in, jnp.min(q, axis=1), prior,
-                                kappa, jacobian, allow=finite & valid)
+                                jacobian, allow=finite & valid)
         q = jnp.where(new, jnp.zeros((), q.dtype), q)
         # the creation above is this mode's: the reference's template rule never adds here
         return update_impl(state, x, y, q, add=False, valid=valid)
@@ -247,30 +227,25 @@ def _update_impl(state, x, y, kappa, valid=True, *, prior, mode, jacobian):
     return state, yp + mean
 
 
-def _fit_chunk_impl(state, X, Y, valid, kappa, **static):
+def _fit_chunk_impl(state, X, Y, valid, **static):
     return jax.lax.scan(
-        lambda s, xyv: _update_impl(s, *xyv[:2], kappa, xyv[2], **static), state, (X, Y, valid)
+        lambda s, xyv: _update_impl(s, *xyv[:2], xyv[2], **static), state, (X, Y, valid)
     )
 
 
 _predict = jax.jit(_predict_impl, static_argnames=_STATIC)
-_update = jax.jit(_update_impl, static_argnames=_STATIC)
-_fit_chunk = jax.jit(_fit_chunk_impl, static_argnames=_STATIC)
+_update = jax.jit(_update_impl, static_argnames=_STATIC[:3])
+_fit_chunk = jax.jit(_fit_chunk_impl, static_argnames=_STATIC[:3])
 
 
-def _fit(state, X, Y, kappa, *, chunk=grow.DEFAULT_CHUNK, **static):
+def _fit(state, X, Y, *, chunk=grow.DEFAULT_CHUNK, **static):
     """`update` over a stream in compiled chunks, growing the model between them (as
     `jlwpr.fit`; inside ``jit``/``vmap``, one scan at the model's limits)."""
-    dt = state.params.w_gen.dtype
-    check_input_array("X", X)
-    check_input_array("Y", Y)
-    X, Y = jnp.asarray(X, dt), jnp.asarray(Y, dt)
-    if Y.ndim == 1:
-        Y = Y[:, None]
+    X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
 
     def chunk_fn(s, xs, ys, v):
-        return _fit_chunk(s, xs, ys, v, kappa, **static)
+        return _fit_chunk(s, xs, ys, v, **static)
 
-    if grow.is_traced(state, X, Y, kappa):
+    if grow.is_traced(state, X, Y):
         return chunk_fn(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
     return grow.fit_chunked(chunk_fn, state, X, Y, chunk)

@@ -300,7 +300,7 @@ def init(
     kernel: str = "gaussian",
     active_size: int | None = None,
     prune: str = "narrower",
-    metric_optimizer: Any = None,
+    metric_optimizer: str = "reference",
     linear_cache: bool = False,
     params: LWPRParams | None = None,
     dtype: Any = None,
@@ -324,7 +324,8 @@ def init(
       active_size: the largest active set an update visits (None: the capacity); a surplus of
         RFs with w > 0.001 is counted in ``n_saturated``.
       prune: ``"narrower"`` (default; doc/Matlab) or ``"wider"`` (C library).
-      metric_optimizer: None (reference rule) or ``params -> optax.GradientTransformation``.
+      metric_optimizer: ``"reference"`` (the reference's rule) or an optax optimizer's name
+        (``"adam"``, ...; `METRIC_OPTIMIZERS`) run at the rate ``metric_rate``.
       linear_cache: keep each RF's prediction as a linear model (``rf.lin``): predictions
         without confidence become one pass over all slots, updates a little dearer.
       params: ready-made :class:`LWPRParams` (e.g. traced under ``vmap``); exclusive with
@@ -332,7 +333,8 @@ def init(
       dtype: float dtype of the state (default JAX's default float; float64 needs x64).
       **hyper: hyperparameters of spec §2 by their reference names (``init_D``, ``init_alpha``,
         ``w_gen``, ``w_prune``, ``penalty``, ``meta_rate``, ``init_lambda``, ``final_lambda``,
-        ``tau_lambda``, ``init_S2``, ``add_threshold``, ``norm_in``, ``norm_out``).
+        ``tau_lambda``, ``init_S2``, ``add_threshold``, ``norm_in``, ``norm_out``), ``kappa`` and
+        ``metric_rate``.
 
     Returns:
       An :class:`LWPRState` with no RFs.

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from . import add_prune, grow, kernels
 from . import search as search_lib
-from .params import LWPRConfig, LWPRParams, check_input_array
+from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream
 from .regression import update_rf
 from .state import (
     LWPRState,
@@ -165,13 +165,6 @@ def update_store(
     return store, yp, Flags(refused, do_prune, saturated, capped), search
 
 
-def _check_xy(cfg: LWPRConfig, x: jax.Array, y: jax.Array) -> None:
-    if x.shape != (cfg.n_in,):
-        raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
-    if y.shape != (cfg.n_out,):
-        raise ValueError(f"y must have shape ({cfg.n_out},), got {y.shape}")
-
-
 def update_impl(
     state: LWPRState,
     x: Any,
@@ -183,12 +176,7 @@ def update_impl(
     """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`); where
     ``valid`` is False (the padding of a chunk) the state is returned unchanged."""
     cfg, p = state.config, state.params
-    dt = p.w_gen.dtype
-    x = jnp.asarray(x, dt)
-    y = jnp.asarray(y, dt)
-    if y.ndim == 0 and cfg.n_out == 1:
-        y = y[None]
-    _check_xy(cfg, x, y)
+    x, y = as_sample(cfg, x, y, p.w_gen.dtype)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     ok = finite & valid
     xn = jnp.where(ok, x, 0.0) / p.norm_in
@@ -228,8 +216,7 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
       (state', yp): the new model and the a-posteriori prediction (n_out,) made during the
       update (spec §3.4: only updated, trustworthy RFs; 0 if there are none).
     """
-    check_input_array("x", x)
-    check_input_array("y", y)
+    as_sample(state.config, x, y, state.params.w_gen.dtype)  # raise before tracing
     if grow.is_traced(state, x, y):
         return _update(state, x, y)
     return grow.run_growing(lambda s: _update(s, x, y), state)
@@ -257,18 +244,7 @@ def fit(
     Returns:
       (state', Yp): the final model and the (T, n_out) a-posteriori predictions.
     """
-    check_input_array("X", X)
-    check_input_array("Y", Y)
-    dt = state.params.w_gen.dtype
-    X = jnp.asarray(X, dt)
-    Y = jnp.asarray(Y, dt)
-    if Y.ndim == 1:
-        Y = Y[:, None]
-    cfg = state.config
-    if X.ndim != 2 or X.shape[1:] != (cfg.n_in,) or Y.shape != (X.shape[0], cfg.n_out):
-        raise ValueError(
-            f"X must be (T, {cfg.n_in}) and Y (T, {cfg.n_out}); got {X.shape} and {Y.shape}"
-        )
+    X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
     if grow.is_traced(state, X, Y):
         return _fit_chunk(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
@@ -294,15 +270,14 @@ def add_rf(
     slope: jax.Array | None = None,
     *,
     output: int = 0,
-    kappa: jax.Array | float = 1.0,
 ) -> LWPRState:
     """Create one RF at x for ``output`` holding a given local model (spec §3.3, §9).
 
     In raw units the model is y(x') = value + slopeᵀ(x' − x). It is converted to normalised
     units (b = value/norm_out, g_j = slope_j · norm_in_j / norm_out) and written into the first
     free slot with the init metric (init_D, init_alpha). With ``slope``, the RF is seeded as if κ
-    samples had produced the model, predicts exactly that model from birth and counts as
-    trustworthy; without, it is the reference's fresh RF (beta0 = value/norm_out, R = 2).
+    (``params.kappa``) samples had produced the model, predicts exactly that model from birth
+    and counts as trustworthy; without, it is the reference's fresh RF (beta0 = value/norm_out, R = 2).
     If the capacity is full, the RF is refused and counted in ``n_refused``; an RF whose model
     is not finite is rejected and counted in ``n_rejected``.
 
@@ -312,7 +287,6 @@ def add_rf(
       value: raw intercept at x (scalar).
       slope: optional (n_in,) raw gradient.
       output: output index (static).
-      kappa: pseudo-count of the given model (> 0).
 
     Returns:
       The new state.
@@ -321,9 +295,7 @@ def add_rf(
     dt = p.w_gen.dtype
     if not 0 <= output < cfg.n_out:
         raise ValueError(f"output must be in [0, {cfg.n_out}), got {output}")
-    x = jnp.asarray(x, dt)
-    if x.shape != (cfg.n_in,):
-        raise ValueError(f"x must have shape ({cfg.n_in},), got {x.shape}")
+    x = as_input(cfg, x, dt)
     xn = x / p.norm_in
     b = jnp.asarray(value, dt) / p.norm_out[output]
     g = None
@@ -333,7 +305,7 @@ def add_rf(
             raise ValueError(f"slope must have shape ({cfg.n_in},), got {slope.shape}")
         g = slope * p.norm_in / p.norm_out[output]
     rf = add_prune.make_rf(
-        cfg, p, xn, p.init_M, p.init_D, p.init_alpha, b, min(2, cfg.n_in), slope=g, kappa=kappa
+        cfg, p, xn, p.init_M, p.init_D, p.init_alpha, b, min(2, cfg.n_in), slope=g
     )
     O = cfg.n_out
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)

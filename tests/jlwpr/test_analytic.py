@@ -28,7 +28,7 @@ def test_linear_1d_learned_exactly_by_one_rf():
     assert int(jlwpr.num_rfs(s)[0]) == 1
     Xt = np.linspace(-1, 1, 101)[:, None]
     np.testing.assert_allclose(
-        np.asarray(jlwpr.predict(s, Xt))[:, 0], 1.7 * Xt[:, 0] - 0.4, atol=1e-10
+        np.asarray(jlwpr.predict(s, Xt).mean)[:, 0], 1.7 * Xt[:, 0] - 0.4, atol=1e-10
     )
     _, J = jlwpr.predict_jacobian(s, Xt[3])
     np.testing.assert_allclose(J, [[1.7]], atol=1e-10)
@@ -48,7 +48,7 @@ def test_linear_nd_learned_by_one_rf():
     s, _ = jlwpr.fit(s, X, Y)
     assert int(jlwpr.num_rfs(s)[0]) == 1 and int(s.rfs.n_reg[0, 0]) == 3
     Xt = rng.uniform(-1, 1, (200, 3))
-    err = np.abs(np.asarray(jlwpr.predict(s, Xt))[:, 0] - (Xt @ a + 0.3))
+    err = np.abs(np.asarray(jlwpr.predict(s, Xt).mean)[:, 0] - (Xt @ a + 0.3))
     assert err.max() < 0.02 * np.std(Y)
 
 
@@ -67,7 +67,7 @@ def test_pls_full_rank_matches_least_squares():
     A = np.c_[X, np.ones(len(X))]
     coef = np.linalg.lstsq(A, Y, rcond=None)[0]
     Xt = rng.uniform(-1, 1, (200, 2))
-    p = np.asarray(jlwpr.predict(s, Xt))[:, 0]
+    p = np.asarray(jlwpr.predict(s, Xt).mean)[:, 0]
     # statistical agreement: well inside the noise level (standard error ≈ 0.004)
     assert np.abs(p - np.c_[Xt, np.ones(200)] @ coef).max() < 0.05 * sigma
     # the intercept at the weighted mean is the weighted mean of y exactly
@@ -212,8 +212,8 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
         h = 1e-6
         fd = [
             (
-                jlwpr.predict(s, x + h * e, dense=True)[0]
-                - jlwpr.predict(s, x - h * e, dense=True)[0]
+                jlwpr.predict(s, x + h * e, dense=True).mean[0]
+                - jlwpr.predict(s, x - h * e, dense=True).mean[0]
             )
             / (2 * h)
             for e in np.eye(2)
@@ -221,7 +221,7 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
         np.testing.assert_allclose(np.asarray(J[0]), np.asarray(fd), rtol=1e-5, atol=1e-6)
         # the cached linear models agree with the PLS projections of the confidence path
         for dense in (False, True):
-            yp2, _ = jlwpr.predict(s, x, cutoff=0.001, conf=True, dense=dense)
+            yp2 = jlwpr.predict(s, x, cutoff=0.001, conf=True, dense=dense).mean
             np.testing.assert_allclose(np.asarray(yp2), np.asarray(yp), rtol=1e-12)
 
 
@@ -239,12 +239,13 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
         diag_only=diag,
         norm_in=norm_in,
         norm_out=[2.0, 0.7],
+        kappa=5.0,
         dtype=F64,
     )
     c = rng.uniform(-1, 1, n_in)
     b = 0.37
     g = rng.standard_normal(n_in)
-    s = jlwpr.add_rf(s, c, b, g, output=1, kappa=5.0)
+    s = jlwpr.add_rf(s, c, b, g, output=1)
     assert np.asarray(jlwpr.num_rfs(s)).tolist() == [0, 1]
     assert bool(s.rfs.trustworthy[1, 0])
     for x in c + rng.uniform(-0.5, 0.5, (5, n_in)):
@@ -253,7 +254,7 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
         np.testing.assert_allclose(np.asarray(J[1]), g, rtol=0, atol=1e-9)
         assert float(yp[0]) == 0.0
     # a zero slope gives the reference's default direction e1 with beta1 = 0
-    s0 = jlwpr.add_rf(s, c, b, np.zeros(n_in), output=0, kappa=5.0)
+    s0 = jlwpr.add_rf(s, c, b, np.zeros(n_in), output=0)
     yp, J = jlwpr.predict_jacobian(s0, c + 0.1)
     np.testing.assert_allclose(float(yp[0]), b, atol=1e-12)
     np.testing.assert_allclose(np.asarray(J[0]), 0.0, atol=1e-12)
@@ -264,11 +265,12 @@ def test_seeded_rf_keeps_its_model_under_consistent_data():
     """Samples drawn from the given linear model leave the seeded RF's prediction unchanged."""
     rng = np.random.default_rng(7)
     c, b, g = np.array([0.2, -0.1]), 0.5, np.array([1.0, -2.0])
-    s = jlwpr.init(2, 1, capacity=8, init_D=1e-4, w_gen=1e-6, dtype=F64)
-    s = jlwpr.add_rf(s, c, b, g, kappa=10.0)
+    s = jlwpr.init(2, 1, capacity=8, init_D=1e-4, w_gen=1e-6, kappa=10.0, dtype=F64)
+    s = jlwpr.add_rf(s, c, b, g)
     X = c + rng.uniform(-0.3, 0.3, (500, 2))
     s, yp = jlwpr.fit(s, X, b + (X - c) @ g)
     assert int(jlwpr.num_rfs(s)[0]) == 1
     Xt = c + rng.uniform(-0.3, 0.3, (20, 2))
     # incremental PLS moves u slightly towards Σ_x g (spec §3.2b), so not to machine precision
-    np.testing.assert_allclose(np.asarray(jlwpr.predict(s, Xt))[:, 0], b + (Xt - c) @ g, atol=0.05)
+    yp = np.asarray(jlwpr.predict(s, Xt).mean)[:, 0]
+    np.testing.assert_allclose(yp, b + (Xt - c) @ g, atol=0.05)

@@ -5,7 +5,6 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import jlwpr
@@ -79,7 +78,7 @@ def test_bad_sample_shapes_raise():
     with pytest.raises(ValueError):
         jlwpr.update(s, jnp.zeros(3), jnp.zeros(1))
     with pytest.raises(ValueError):
-        jlwpr.predict(s, jnp.zeros((4, 3))).mean
+        jlwpr.predict(s, jnp.zeros((4, 3)))
 
 
 def test_determinism(stream):
@@ -136,8 +135,9 @@ def test_load_reads_format_1_files(tmp_path, stream):
         arrays = {k: f[k] for k in f.files if k != "__meta__"}
     names = [n for n, k in meta.pop("fields") for _ in range(k)]
     newer = ("n_capped", "n_rejected", "search")  # fields format 1 did not have either
+    end = names.index("params") + len(jlwpr.LWPRParams._fields)  # nor kappa, metric_rate
     old = [arrays[f"leaf_{i:04d}"] for i, name in enumerate(names)
-           if i != 4 and name not in newer]  # leaf 4 is store.lin
+           if i != 4 and name not in newer and i not in (end - 2, end - 1)]  # 4: store.lin
     meta.update(format_version=1, n_leaves=len(old))
     v1 = tmp_path / "v1.npz"
     np.savez(v1, __meta__=np.asarray(json.dumps(meta)),
@@ -260,13 +260,9 @@ def test_outputs_are_independent(stream):
         np.testing.assert_allclose(yp1[:, 0], yp2[:, d], rtol=1e-9, atol=1e-12)
 
 
-def test_custom_optax_metric_optimizer(stream):
+def test_named_optax_metric_optimizer(stream):
     X, Y = stream
-
-    def opt(p):
-        return optax.chain(jlwpr.scale_by_transient(), optax.sgd(5.0))
-
-    s = jlwpr.init(2, 1, capacity=96, metric_optimizer=opt, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity=96, metric_optimizer="sgd", metric_rate=5.0, **CONFIGS["B"])
     s, _ = jlwpr.fit(s, X, Y)
     G, YT = cross_grid()
     assert nmse(YT, np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.2
@@ -347,7 +343,7 @@ def test_sparse_prediction_equals_dense(stream, active_size):
     s, _ = jlwpr.fit(s, X, Y)
     G, _ = cross_grid()
     for cut in (0.0, 0.001, 0.1):
-        p, c = jlwpr.predict(s, G, cutoff=cut, conf=True)
-        pd, cd = jlwpr.predict(s, G, cutoff=cut, conf=True, dense=True)
+        p, c, _ = jlwpr.predict(s, G, cutoff=cut, conf=True)
+        pd, cd, _ = jlwpr.predict(s, G, cutoff=cut, conf=True, dense=True)
         np.testing.assert_allclose(np.asarray(p), np.asarray(pd), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.asarray(c), np.asarray(cd), rtol=1e-9, atol=1e-12)

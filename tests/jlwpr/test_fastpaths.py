@@ -89,26 +89,27 @@ def test_with_rfs_recomputes_the_linear_models():
     edited = st.with_rfs(st.rfs._replace(beta=2.0 * st.rfs.beta, beta0=st.rfs.beta0 - 0.5))
     for _ in range(3):
         x = jnp.asarray(rng.uniform(-1, 1, 4).astype(np.float32))
-        a = jlwpr.predict(edited, x, cutoff=0.0)
-        b, _ = jlwpr.predict(edited, x, cutoff=0.0, conf=True, dense=True)
+        a = jlwpr.predict(edited, x, cutoff=0.0).mean
+        b = jlwpr.predict(edited, x, cutoff=0.0, conf=True, dense=True).mean
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-5)
-        assert not np.allclose(np.asarray(a), np.asarray(jlwpr.predict(st, x, cutoff=0.0)))
+        assert not np.allclose(np.asarray(a), np.asarray(jlwpr.predict(st, x, cutoff=0.0).mean))
 
 
 @pytest.mark.parametrize("linear_cache", [False, True])
 def test_prior_learner_shared_distances_equal_separate_steps(linear_cache):
     # few RFs: the prior creates some
     st, rng = trained(np.float32, n=40, seed=1, linear_cache=linear_cache)
-    learner = jlwpr.prior_learner(linear_prior, kappa=2.0)
+    learner = jlwpr.with_prior(jlwpr.lwpr(4, 2), linear_prior)
+    st = st._replace(params=st.params._replace(kappa=jnp.asarray(2.0, st.params.kappa.dtype)))
 
     @jax.jit
     def ref_predict(s, x):
-        s = PR.create_from_prior(s, x, linear_prior, 2.0)
-        return P._predict_one(s, x, 0.0, False)[0], s
+        s = PR.create_from_prior(s, x, linear_prior)
+        return P.predict_one(s, x, 0.0, False)[0], s
 
     @jax.jit
     def ref_update(s, x, y):
-        return update_impl(PR.create_from_prior(s, x, linear_prior, 2.0), x, y)[0]
+        return update_impl(PR.create_from_prior(s, x, linear_prior), x, y)[0]
 
     for _ in range(20):
         x = jnp.asarray(rng.uniform(-1.5, 1.5, 4).astype(np.float32))
@@ -117,7 +118,8 @@ def test_prior_learner_shared_distances_equal_separate_steps(linear_cache):
         # reference: the public creation, then the confidence path's prediction (PLS
         # projections of every RF); the learner adds the new RFs to one pass's sums instead
         yp_ref, s_ref = ref_predict(st, x)
-        yp, s_new = learner.predict(st, x, 0.0)
+        s_new, yp = learner.predict(st, x, cutoff=0.0)
+        yp = yp.mean
         for a, b in zip(s_new.store, s_ref.store, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_allclose(np.asarray(yp), np.asarray(yp_ref), rtol=2e-5, atol=2e-5)

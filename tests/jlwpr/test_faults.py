@@ -66,12 +66,16 @@ def kink_at_far(x):  # finite value, infinite slope: d|t|^(1/2)/dt at t = 0
     return jnp.stack([jnp.sqrt(jnp.abs(x[0] - FAR[0])), jnp.sqrt(jnp.abs(x[1] - FAR[1]))])
 
 
+def taylor(prior):
+    return jlwpr.with_prior(jlwpr.lwpr(2, 2), prior)
+
+
 def taylor_predict(prior):
-    return lambda s: jlwpr.prior_learner(prior).predict(s, FAR)[1]
+    return lambda s: taylor(prior).predict(s, FAR)[0]
 
 
 def taylor_update(prior):
-    return lambda s: jlwpr.prior_learner(prior).update(s, FAR, jnp.zeros(2))[0]
+    return lambda s: taylor(prior).update(s, FAR, jnp.zeros(2))[0]
 
 
 # (fault, action on the trained model, the counters that rise and by how much); everything else
@@ -103,24 +107,25 @@ COUNTED = [
 def test_counted_faults_change_nothing_else(trained, fault, act, delta):
     after = act(trained)
     assert_only(trained, after, **delta)
-    y = jlwpr.predict(after, jnp.array([[0.1, 0.2], [2.0, 2.0]]))
+    y = jlwpr.predict(after, jnp.array([[0.1, 0.2], [2.0, 2.0]])).mean
     assert np.all(np.isfinite(np.asarray(y))), fault
 
 
 def test_nan_prior_rejects_only_its_output_and_poisons_nothing(trained):
     """A prior NaN in output 1 only: output 0 gets its Taylor RF, output 1 none; output 1 still
     predicts finite values everywhere (before the fix one NaN RF made it NaN for ever)."""
-    learner = jlwpr.prior_learner(nan_at_far)
-    y, s = learner.predict(trained, FAR)
+    learner = taylor(nan_at_far)
+    s, y = learner.predict(trained, FAR)
+    y = y.mean
     np.testing.assert_array_equal(jlwpr.num_rfs(s) - jlwpr.num_rfs(trained), [1, 0])
     np.testing.assert_array_equal(s.n_rejected, [0, 1])
     np.testing.assert_array_equal(s.n_refused, trained.n_refused)
     assert np.isfinite(float(y[0]))
     q = jnp.asarray(np.random.default_rng(1).uniform(-4, 4, (64, 2)))
-    assert np.all(np.isfinite(np.asarray(jlwpr.predict(s, q))))
+    assert np.all(np.isfinite(np.asarray(jlwpr.predict(s, q).mean)))
     for x in q[:8]:
-        yq, s = learner.predict(s, x)
-        assert np.all(np.isfinite(np.asarray(yq)))
+        s, yq = learner.predict(s, x)
+        assert np.all(np.isfinite(np.asarray(yq.mean)))
 
 
 # --- IDBD memory terms (meta=True) -----------------------------------------------------------
@@ -209,8 +214,8 @@ def _save_into_directory(tmp_path):
 
 
 def _prior_x(method):
-    learner = jlwpr.prior_learner(lambda x: x[:1] * 0.0)
-    s = jlwpr.init(2)
+    learner = jlwpr.with_prior(jlwpr.lwpr(2), lambda x: x[:1] * 0.0)
+    s = learner.init()
     x, y = jnp.array([1 + 1j, 0.0]), jnp.ones(1)
     if method == "predict":
         return learner.predict(s, x)
@@ -324,11 +329,16 @@ def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
         meta = json.loads(str(f["__meta__"]))
         arrays = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
     names = [n for n, k in meta["fields"] for _ in range(k)]
-    # format 2 had no n_capped, n_rejected, search (trailing fields, read by position)
+    # format 2 had no n_capped, n_rejected, search (trailing fields, read by position); formats
+    # 2 and 3 had no kappa and metric_rate (the last two leaves of params)
     gone = ("n_capped", "n_rejected", "search") if version == 2 else (newest,)
-    old = [a for a, n in zip(arrays, names, strict=True) if n not in gone]
+    first = names.index("params") + len(jlwpr.LWPRParams._fields)
+    new_params = {first - 2, first - 1}
+    old = [a for i, (a, n) in enumerate(zip(arrays, names, strict=True))
+           if n not in gone and i not in new_params]
     meta = dict(meta, format_version=version, n_leaves=len(old))
-    meta["fields"] = [f for f in meta["fields"] if f[0] not in gone]
+    meta["fields"] = [[f[0], f[1] - 2 * (f[0] == "params")] for f in meta["fields"]
+                      if f[0] not in gone]
     if version == 2:
         del meta["fields"]
     v = tmp_path / "old.npz"
@@ -370,14 +380,14 @@ def test_fit_parallel_skips_a_non_finite_sample_everywhere_like_fit():
         "import jax, numpy as np\n"
         "assert jax.device_count() == 2, jax.devices()\n"
         "import jlwpr\n"
-        "from tests.test_lwpr_parallel import model, stream\n"
+        "from tests.jlwpr.test_parallel import model, stream\n"
         "X, Y = stream(n=120)\n"
         "Y = Y.at[5, 3].set(np.nan).at[9, 0].set(np.inf); X = X.at[20, 1].set(np.nan)\n"
         "res = {}\n"
         "for name, f in (('par', jlwpr.fit_parallel), ('fit', jlwpr.fit)):\n"
         "    s, Yp = f(model(), X, Y)\n"
         "    res[name] = {k: np.asarray(v).tolist() for k, v in\n"
-        "                 [('Yp', Yp), ('q', jlwpr.predict(s, X[::7])), ('rfs', jlwpr.num_rfs(s))]\n"
+        "                 [('Yp', Yp), ('q', jlwpr.predict(s, X[::7]).mean), ('rfs', jlwpr.num_rfs(s))]\n"
         "                 + [(c, getattr(s, c)) for c in\n"
         "                  s._fields if c.startswith('n_')]}\n"
         "print(json.dumps(res))\n"

@@ -101,8 +101,8 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     r = jlwpr.resize(s, capacity=2 * s.config.capacity, max_reg=2, active_size=32)
     G = jnp.asarray(X[:50])
     np.testing.assert_allclose(
-        np.asarray(jlwpr.predict(r, G, conf=True)[1]),
-        np.asarray(jlwpr.predict(s, G, conf=True)[1]),
+        np.asarray(jlwpr.predict(r, G, conf=True).conf),
+        np.asarray(jlwpr.predict(s, G, conf=True).conf),
         rtol=1e-12,
     )
     np.testing.assert_array_equal(jlwpr.num_rfs(r), jlwpr.num_rfs(s))

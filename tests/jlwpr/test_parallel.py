@@ -61,7 +61,7 @@ def test_groups_learn_what_the_whole_model_learns():
     np.testing.assert_allclose(jlwpr.resize(merged, **sizes).store.f,
                                jlwpr.resize(whole, **sizes).store.f, rtol=1e-12, atol=1e-12)
     q = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (50, 3)))
-    np.testing.assert_allclose(jlwpr.predict(merged, q), jlwpr.predict(whole, q), rtol=1e-12,
+    np.testing.assert_allclose(jlwpr.predict(merged, q).mean, jlwpr.predict(whole, q).mean, rtol=1e-12,
                                atol=1e-12)
 
 
@@ -106,7 +106,7 @@ def test_fit_parallel_on_two_host_devices_equals_fit():
         "import jax, numpy as np\n"
         "assert jax.device_count() == 2, jax.devices()\n"
         "import jlwpr\n"
-        "from tests.test_lwpr_parallel import model, stream\n"
+        "from tests.jlwpr.test_parallel import model, stream\n"
         "X, Y = stream()\n"
         "s, Yp = jlwpr.fit_parallel(model(), X, Y)\n"
         "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"

@@ -32,7 +32,7 @@ def test_cross_parity(fitted):
     errs, counts = [], []
     for i in SEEDS:
         s = unstack(S, i)
-        p = np.asarray(jlwpr.predict(s, G, cutoff=0.001))[:, 0]
+        p = np.asarray(jlwpr.predict(s, G, cutoff=0.001).mean)[:, 0]
         errs.append(nmse(YT, p))
         counts.append(int(jlwpr.num_rfs(s)[0]))
         assert int(s.n_refused[0]) == 0 and int(s.n_skipped) == 0
@@ -52,7 +52,7 @@ def test_cross_confidence_coverage(fitted):
         pytest.skip("coverage is a config-C figure")
     G, YT = cross_grid()
     for i in SEEDS:
-        p, c = jlwpr.predict(unstack(S, i), G, conf=True)
+        p, c, _ = jlwpr.predict(unstack(S, i), G, conf=True)
         p, c = np.asarray(p)[:, 0], np.asarray(c)[:, 0]
         assert np.mean(np.abs(YT - p) <= c) >= 0.95
         assert 0.09 <= np.median(c) <= 0.18
@@ -62,7 +62,7 @@ def test_far_from_data_is_zero_with_huge_conf(fitted):
     """Far from any RF the prediction is exactly 0 with conf = 1e20 (spec §5.6)."""
     _, S = fitted
     s = unstack(S, 0)
-    p, c = jlwpr.predict(s, jnp.array([50.0, -50.0]), conf=True)
+    p, c, _ = jlwpr.predict(s, jnp.array([50.0, -50.0]), conf=True)
     assert float(p[0]) == 0.0 and float(c[0]) == 1e20
 
 
@@ -77,7 +77,7 @@ def test_onedim_parity():
             1, 1, init_D=20.0, penalty=1e-4, init_alpha=40.0, capacity=64, active_size=16
         )
         s, _ = jlwpr.fit(s, X, Y)
-        p, c = jlwpr.predict(s, xt[:, None], conf=True, cutoff=0.0)
+        p, c, _ = jlwpr.predict(s, xt[:, None], conf=True, cutoff=0.0)
         errs.append(nmse(yt, np.asarray(p)[:, 0]))
         counts.append(int(jlwpr.num_rfs(s)[0]))
         ratios.append(np.median(np.asarray(c)[1:, 0] / (0.1 * xt[1:])))

@@ -34,25 +34,34 @@ def random_x(rng):
     )
 
 
+SIZES = dict(capacity=32, max_reg=2, active_size=8, init_D=0.5)
+
+
 def empty(norm_in, **kw):
-    return jlwpr.init(
-        18, 6, capacity=32, max_reg=2, active_size=8, init_D=0.5, norm_in=norm_in, **kw
-    )
+    return jlwpr.init(18, 6, norm_in=norm_in, **SIZES, **kw)
+
+
+def with_prior(prior, norm_in, mode="taylor", jacobian="jacfwd", **kw):
+    """The learner with ``prior`` over the test's small 18-D, 6-output model."""
+    base = jlwpr.lwpr(18, 6, norm_in=norm_in, **SIZES, **kw)
+    return jlwpr.with_prior(base, prior, mode=mode, jacobian=jacobian)
 
 
 @pytest.mark.parametrize("diag_only", [True, False], ids=["diagonal", "full-metric"])
 def test_cold_start_predicts_the_prior_and_its_taylor_model(full_prior, norm_in, diag_only):
     prior = full_prior
-    learner = jlwpr.prior_learner(prior, kappa=5.0)
+    learner = with_prior(prior, norm_in, kappa=5.0, diag_only=diag_only)
     rng = np.random.default_rng(0)
     for _ in range(3):
         x = random_x(rng)
-        y, state = learner.predict(empty(norm_in, diag_only=diag_only), x)
+        state, y = learner.predict(learner.init(), x)
+        y = y.mean
         np.testing.assert_allclose(y, prior(x), rtol=0, atol=1e-9)
         np.testing.assert_array_equal(jlwpr.num_rfs(state), 1)
         # A point inside the new RF (w > w_gen, so nothing is created): the Taylor model.
         dx = rng.normal(0, 0.02, 18) * norm_in
-        y2, state2 = learner.predict(state, x + dx)
+        state2, y2 = learner.predict(state, x + dx)
+        y2 = y2.mean
         np.testing.assert_array_equal(jlwpr.num_rfs(state2), 1)
         taylor = prior(x) + jax.jacfwd(prior)(x) @ dx
         np.testing.assert_allclose(y2, taylor, rtol=0, atol=1e-9)
@@ -62,49 +71,49 @@ def test_cold_start_predicts_the_prior_and_its_taylor_model(full_prior, norm_in,
 
 
 def test_exact_prior_predicts_the_true_torque(robot, norm_in):
-    learner = jlwpr.prior_learner(dynamics.make_prior(robot, "full"), jacobian="jacrev")
+    learner = with_prior(dynamics.make_prior(robot, "full"), norm_in, jacobian="jacrev")
     x = random_x(np.random.default_rng(1))
-    y, _ = learner.predict(empty(norm_in), x)
+    _, y = learner.predict(learner.init(), x)
     np.testing.assert_allclose(
-        y, dynamics.inverse_dynamics(robot, x[:6], x[6:12], x[12:]), atol=1e-9
+        y.mean, dynamics.inverse_dynamics(robot, x[:6], x[6:12], x[12:]), atol=1e-9
     )
 
 
 def test_gravity_prior_rfs_predict_the_models_gravity(model, robot, norm_in):
-    learner = jlwpr.prior_learner(dynamics.make_prior(model, "gravity"))
+    learner = with_prior(dynamics.make_prior(model, "gravity"), norm_in)
     q = np.array([0.3, 0.8, -2.5, 0.4, 0.9, -0.2])
     x = np.concatenate([q, np.zeros(12)])
-    y, _ = learner.predict(empty(norm_in), x)
+    y = learner.predict(learner.init(), x)[1].mean
     np.testing.assert_allclose(y, dynamics.gravity(model, q), rtol=0, atol=1e-9)
     assert np.abs(y - dynamics.gravity(robot, q)).max() > 1.0  # the perturbed robot's, not the true
 
 
 def test_training_sample_creates_the_rf_from_the_prior(full_prior, norm_in):
     prior = full_prior
-    learner = jlwpr.prior_learner(prior, kappa=1e6)
+    learner = with_prior(prior, norm_in, kappa=1e6)
     x = random_x(np.random.default_rng(2))
     y = np.asarray(prior(x)) + 3.0
-    state, _ = learner.update(empty(norm_in), x, y)
+    state, _ = learner.update(learner.init(), x, y)
     np.testing.assert_array_equal(jlwpr.num_rfs(state), 1)
     # With a huge pseudo-count, one contradicting sample barely moves the prior's model.
-    np.testing.assert_allclose(jlwpr.predict(state, x), prior(x), rtol=0, atol=1e-4)
-    weak = jlwpr.prior_learner(prior, kappa=1.0)
-    state_weak, _ = weak.update(empty(norm_in), x, y)
-    shift = np.asarray(jlwpr.predict(state_weak, x) - prior(x))
+    np.testing.assert_allclose(jlwpr.predict(state, x).mean, prior(x), rtol=0, atol=1e-4)
+    weak = with_prior(prior, norm_in, kappa=1.0)
+    state_weak, _ = weak.update(weak.init(), x, y)
+    shift = np.asarray(jlwpr.predict(state_weak, x).mean - prior(x))
     assert np.all(shift > 1.0)  # kappa = 1: the sample pulls the intercept about halfway
 
 
 def test_residual_mode_cold_start_is_the_prior(model, norm_in):
     prior = dynamics.make_prior(model, "rbd")
-    learner = jlwpr.prior_learner(prior, mode="residual")
+    learner = with_prior(prior, norm_in, mode="residual")
     x = random_x(np.random.default_rng(3))
-    y, state = learner.predict(empty(norm_in), x)
-    np.testing.assert_allclose(y, prior(x), rtol=0, atol=1e-12)
+    state, y = learner.predict(learner.init(), x)
+    np.testing.assert_allclose(y.mean, prior(x), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(jlwpr.num_rfs(state), 0)
 
 
 def test_no_prior_is_plain_lwpr(norm_in):
-    learner = jlwpr.prior_learner(None)
+    learner = with_prior(None, norm_in)
     rng = np.random.default_rng(4)
     X, Y = rng.normal(size=(50, 18)), rng.normal(size=(50, 6))
     s1, yp1 = learner.fit(empty(norm_in), X, Y)
@@ -115,70 +124,64 @@ def test_no_prior_is_plain_lwpr(norm_in):
 
 
 def test_non_finite_samples_create_nothing(full_prior, norm_in):
-    learner = jlwpr.prior_learner(full_prior)
+    learner = with_prior(full_prior, norm_in)
     x = random_x(np.random.default_rng(5))
-    state, _ = learner.update(empty(norm_in), x, np.full(6, np.nan))
+    state, _ = learner.update(learner.init(), x, np.full(6, np.nan))
     np.testing.assert_array_equal(jlwpr.num_rfs(state), 0)
     assert int(state.n_skipped) == 1
 
 
 def test_bad_arguments_raise():
+    base = jlwpr.lwpr(18, 6)
     with pytest.raises(ValueError):
-        jlwpr.prior_learner(lambda x: x, mode="other")
+        jlwpr.with_prior(base, lambda x: x, mode="other")
+    with pytest.raises(ValueError, match="kappa"):
+        jlwpr.lwpr(18, 6, kappa=-1.0)
     with pytest.raises(ValueError):
-        jlwpr.prior_learner(lambda x: x, kappa=-1.0)
-    with pytest.raises(ValueError):
-        jlwpr.prior_learner(lambda x: x, jacobian="jachess")
+        jlwpr.with_prior(base, lambda x: x, jacobian="jachess")
     with pytest.raises(ValueError):
         dynamics.make_prior(dynamics.puma560(), "coriolis")
-    learner = jlwpr.prior_learner(lambda x: x[:3])  # wrong output size
+    learner = jlwpr.with_prior(base, lambda x: x[:3])  # wrong output size
     with pytest.raises(ValueError):
-        learner.predict(jlwpr.init(18, 6), np.zeros(18))
+        learner.predict(learner.init(), np.zeros(18))
 
 
 def test_vmap_over_perturbed_priors_equals_separate_runs(robot, norm_in):
     keys = jax.random.split(jax.random.key(0), 3)
     robots = jax.vmap(lambda k: dynamics.perturb(robot, key=k, spread=0.1))(keys)
     X, Y = dynamics.sum_of_sines_stream(robot, 60, seed=1)
-    ps = [jlwpr.make_params(18, 6, init_D=d, norm_in=norm_in) for d in (0.5, 1.0, 2.0)]
+    ps = [jlwpr.make_params(18, 6, init_D=d, norm_in=norm_in, kappa=k)
+          for d, k in ((0.5, 1.0), (1.0, 5.0), (2.0, 20.0))]
     params = jax.tree.map(lambda *a: jnp.stack(a), *ps)
-    kappas = jnp.array([1.0, 5.0, 20.0])
+    more = params._replace(kappa=params.kappa * 1.1)
     traces = []
 
-    def run(r, p, kappa):
+    def run(r, p):
         traces.append(1)
-        learner = jlwpr.prior_learner(dynamics.make_prior(r, "full"), kappa=kappa)
-        state = jlwpr.init(18, 6, capacity=32, max_reg=2, active_size=8, params=p)
-        state, _ = learner.fit(state, X, Y)
-        return learner.predict(state, X[-1] + 0.05)[0], jlwpr.num_rfs(state)
+        learner = jlwpr.with_prior(jlwpr.lwpr(18, 6, capacity=32, max_reg=2, active_size=8),
+                                   dynamics.make_prior(r, "full"))
+        state, _ = learner.fit(learner.init(params=p), X, Y)
+        return learner.predict(state, X[-1] + 0.05)[1].mean, jlwpr.num_rfs(state)
 
     batched = jax.jit(jax.vmap(run))
-    y_b, n_b = batched(robots, params, kappas)
-    batched(robots, params, kappas * 1.1)
+    y_b, n_b = batched(robots, params)
+    batched(robots, more)
     assert len(traces) == 1  # one trace (one compilation) for all robots and hyperparameters
     single = jax.jit(run)
     for i in range(3):
-        y_i, n_i = single(*jax.tree.map(lambda leaf, i=i: leaf[i], (robots, params, kappas)))
+        y_i, n_i = single(*jax.tree.map(lambda leaf, i=i: leaf[i], (robots, params)))
         np.testing.assert_allclose(y_b[i], y_i, rtol=1e-10, atol=1e-9)
         np.testing.assert_array_equal(n_b[i], n_i)
 
 
 def _learning_curve(prior, mode, X, Y, epochs, norm):
-    learner = jlwpr.prior_learner(prior, kappa=10.0, mode=mode)
-    state = jlwpr.init(
-        18,
-        Y.shape[1],
-        capacity=512,
-        max_reg=2,
-        active_size=32,
-        init_D=2.0,
-        norm_in=norm,
-        w_gen=0.2,
-        init_alpha=10.0,
-    )
+    base = jlwpr.lwpr(18, Y.shape[1], capacity=512, max_reg=2, active_size=32, init_D=2.0,
+                      norm_in=norm, w_gen=0.2, init_alpha=10.0, kappa=10.0)
+    learner = jlwpr.with_prior(base, prior, mode=mode)
+    state = learner.init()
     Xtr, Ytr, Xte, Yte = X[::2], Y[::2], X[1::2], Y[1::2]
     evaluate = jax.jit(
-        lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x)[::-1], s, xs)[1]
+        lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x), s, xs)[1].mean
     )
     errors = []
     for epoch in range(epochs + 1):
