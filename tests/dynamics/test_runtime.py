@@ -48,6 +48,7 @@ def _run(small_loop_bytes):
     return json.loads(run_python(RUN, str(small_loop_bytes)))
 
 
+@pytest.mark.integration
 def test_small_loop_threshold_changes_no_result():
     hoisted, default = _run(SMALL_LOOP_BYTES), _run(0)
     assert hoisted["n"] == default["n"] and min(default["n"]) > 2
@@ -66,6 +67,7 @@ THREADS = (
 )
 
 
+@pytest.mark.integration
 def test_threads_size_the_intra_op_pool_unless_the_user_did():
     def run(preset, threads):
         nproc, n_threads = run_python(THREADS, preset, str(threads)).split()

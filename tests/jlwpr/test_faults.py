@@ -353,6 +353,7 @@ def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
     assert_only(r, s, **{newest: np.asarray(getattr(s, newest))})
 
 
+@pytest.mark.integration
 def test_load_float64_with_x64_off_says_so(tmp_path, trained):
     path = tmp_path / "model.npz"
     jlwpr.save(path, trained)
@@ -371,6 +372,7 @@ def test_load_float64_with_x64_off_says_so(tmp_path, trained):
 # --- the outputs split over devices ---------------------------------------------------------
 
 
+@pytest.mark.integration
 def test_fit_parallel_skips_a_non_finite_sample_everywhere_like_fit():
     """A NaN in one output's y (or in x): `fit` skips the sample for every output and counts it
     once; `fit_parallel` on 2 host devices must learn exactly the same."""

@@ -97,6 +97,7 @@ def test_invalid_splits_raise():
     assert jlwpr.groups_for(5, 2) == 1
 
 
+@pytest.mark.integration
 def test_fit_parallel_on_two_host_devices_equals_fit():
     X, Y = stream()
     whole, Yp = jlwpr.fit(model(), X, Y)

@@ -288,6 +288,7 @@ def test_fresh_discards_a_results_file_of_other_settings(tmp_path):
     assert not (tmp_path / "sweep.jsonl").exists()
 
 
+@pytest.mark.integration
 def test_second_sweep_on_the_same_folder_is_refused(tmp_path):
     out = str(tmp_path)
     code = ("import sys\nfrom sweeps.sweep import sweep_lock\n"

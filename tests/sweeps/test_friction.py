@@ -269,6 +269,7 @@ def test_shape_leaves_out_claims_of_controllers_not_run_and_flags_non_finite():
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_smoke_protocol_shape_with_eq9(tmp_path):
     """The smoke protocol under the eq9 reading writes the shape to summary.json and prints it;
     the claims that hold at this length hold."""

@@ -108,6 +108,7 @@ def test_resume_recomputes_nothing_already_in_the_results_file(exp, stream_sweep
         sw.run_sweep(exp, other, CFGS, out, chunk=2, progress=False)
 
 
+@pytest.mark.integration
 def test_sharded_over_two_host_devices_equals_unsharded(stream_sweep):
     res, _, _ = stream_sweep
     code = (
@@ -180,6 +181,7 @@ def test_best_configuration_file_is_accepted_by_paper(exp, stream_sweep):
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_grid_command_end_to_end(tmp_path):
     from sweeps import grid
 

@@ -2,9 +2,12 @@
 
 import os
 
+import pytest
+
 from tests.notebook_run import run_notebook
 
 
+@pytest.mark.integration
 def test_sweeps_notebook_executes(tmp_path):
     outputs = run_notebook("sweeps.ipynb", timeout=900, cwd=str(tmp_path))
     assert "best score" in outputs and '"lwpr"' in outputs

@@ -60,6 +60,7 @@ def _check_outputs(out):
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_reduced_protocol_shape(tmp_path):
     """Smoke protocol: learning lowers the error; the trained full-prior learner beats CT."""
     out, stdout = _run_cli(["--smoke", "--controllers", "full,full-residual"], tmp_path)
@@ -72,6 +73,7 @@ def test_reduced_protocol_shape(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_quick_command_end_to_end(tmp_path):
     out, stdout = _run_cli(["--quick"], tmp_path)
     s = _check_outputs(out)
@@ -80,6 +82,7 @@ def test_quick_command_end_to_end(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_notebook_runs(tmp_path):
     import nbformat
     from nbclient import NotebookClient
