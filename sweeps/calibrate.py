@@ -16,9 +16,12 @@ The chosen values are the defaults `sweeps.settings.OMEGA_DEFAULTS`; the search 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 import time
+
+from sweeps import cli
 
 PAPER_CT_DEG = 0.98  #: the paper's CT average RMS on the slow asterisk (Tables 1 and 2).
 DEFAULT_OMEGAS = (3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0, 7.0)
@@ -58,7 +61,7 @@ def ct_search(settings, omegas, *, plant: str = "brax") -> list[dict]:
     rows = []
     for w in omegas:
         gains = default_gains(exp.model, ref.q[0], omega=w, zeta=settings.zeta)
-        params = LoopParams(gains=gains, kappa=jnp.asarray(settings.kappa))
+        params = LoopParams(gains=gains)
         _, log = loop.run(exp.model, params, state0, ref)
         rms = rms_deg(log.q, ref.q)
         rows.append(dict(omega=w, rms=rms.tolist(), avg=float(rms.mean()),
@@ -93,29 +96,16 @@ def markdown(rows: list[dict], best: dict, friction: str, target: float) -> str:
     return "\n".join(out) + "\n"
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        out = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
-    if not out or not all(math.isfinite(v) and v > 0 for v in out):
-        raise argparse.ArgumentTypeError(f"expected finite numbers > 0, got {text!r}")
-    return out
-
-
 def parse_args(argv=None):
-    from sweeps.settings import FRICTION_READINGS
-
     p = argparse.ArgumentParser(prog="python -m sweeps.calibrate",
                                 description=__doc__.split("\n")[0])
-    p.add_argument("--friction", choices=FRICTION_READINGS, default=None,
-                   help="friction reading (default: the settings file's, else rtb)")
-    p.add_argument("--omega", type=_floats, default=list(DEFAULT_OMEGAS),
+    cli.add_plant_and_friction(p)
+    p.add_argument("--omega", type=functools.partial(cli.floats, positive=True),
+                   default=list(DEFAULT_OMEGAS),
                    help="comma-separated natural frequencies (rad/s) to try, default "
                         + ",".join(f"{w:g}" for w in DEFAULT_OMEGAS))
     p.add_argument("--target", type=float, default=PAPER_CT_DEG,
                    help=f"average RMS to aim at (deg, default {PAPER_CT_DEG})")
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
     p.add_argument("--out", default=None, help="write the search as JSON to this file")
     return p.parse_args(argv)
@@ -125,13 +115,12 @@ def main(argv=None) -> int:
     """0 on success, 2 on bad input."""
     args = parse_args(argv)
     from dynamics.runtime import configure
-    from sweeps.settings import InputError, Settings
+    from sweeps.settings import InputError
 
     configure(threads=1)
     t0 = time.time()
     try:
-        overrides = {"friction": args.friction} if args.friction else None
-        settings = Settings.from_json(args.config, overrides)
+        settings = cli.settings(args)
     except InputError as err:
         print(f"python -m sweeps.calibrate: error: {err}", file=sys.stderr)
         return 2

@@ -13,8 +13,8 @@ Each control step k (period ``dt_control``):
    robot for the native plant), so the sample is exact inverse dynamics of the plant;
    ``qdd_source="diff"`` uses the mean acceleration over the hold, (qd_{k+1} - qd_k) / dt_control.
 
-Everything numeric (gains, the prior's pseudo-count kappa, LWPR hyperparameters in
-``state.lwpr.params``, the controller's model) is an argument of the jitted ``run``; the switches
+Everything numeric (gains, the LWPR hyperparameters in ``state.lwpr.params``, the prior's
+pseudo-count kappa among them, the controller's model) is an argument of the jitted ``run``; the switches
 (controller, prior kind, mode, plant, step sizes) are a static `LoopConfig`. So
 ``jax.vmap(run, in_axes=(...))`` maps over hyperparameters (the brax plant is built from the
 concrete true robot; the model may be traced).
@@ -35,6 +35,7 @@ from dynamics.priors import make_prior
 from dynamics.robot import Robot
 from sweeps.control import Gains, learner_input, pd
 
+DT_CONTROL = 1.0 / 400.0  #: control and learning period (s): the paper's 400 Hz.
 CONTROLLERS = ("ct", "lwpr")
 PLANTS = ("brax", "native")
 
@@ -49,7 +50,7 @@ class LoopConfig:
         ``none``); CT always uses ``full``.
       mode: ``"taylor"`` (the paper) or ``"residual"``.
       plant: ``"brax"`` or ``"native"``.
-      dt_control: control and learning period (s), 1/400.
+      dt_control: control and learning period (s), `DT_CONTROL`.
       dt_plant: plant step (s), 5e-4.
       qdd_source: ``"plant"`` or ``"diff"`` (module docstring).
       learn: update LWPR online.
@@ -60,7 +61,7 @@ class LoopConfig:
     prior: str = "full"
     mode: str = "taylor"
     plant: str = "brax"
-    dt_control: float = 1.0 / 400.0
+    dt_control: float = DT_CONTROL
     dt_plant: float = 5e-4
     qdd_source: str = "plant"
     learn: bool = True
@@ -94,7 +95,6 @@ class LoopParams(NamedTuple):
     """Numeric parameters of the loop (array leaves, vmappable)."""
 
     gains: Gains
-    kappa: jax.Array  #: () pseudo-count of the prior's Taylor model in a new RF.
 
 
 class LoopState(NamedTuple):
@@ -160,9 +160,6 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
         full = make_prior(model, "full")
         if cfg.controller == "lwpr":
             learner = jlwpr.with_prior(None, make_prior(model, cfg.prior), mode=cfg.mode)
-            lw = state.lwpr
-            state = state._replace(lwpr=lw._replace(params=lw.params._replace(
-                kappa=jnp.asarray(params.kappa, lw.params.kappa.dtype))))
 
         def body(carry: LoopState, r):
             q_d, qd_d, qdd_d = r

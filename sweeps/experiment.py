@@ -12,17 +12,15 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import dynamics
 from dynamics.robot import Robot
-from sweeps.closed_loop import LoopParams, Reference
+from sweeps.closed_loop import DT_CONTROL, LoopParams, Reference
 from sweeps.control import Gains, default_gains
 from sweeps.settings import Settings, normalisation
 from sweeps.trajectory import SPEEDS, JointTrajectory, TaskPath, cycle_time, joint_trajectory
 
-DT_CONTROL = 1.0 / 400.0  #: control and learning period (s).
 STAGES = ("slow", "fast")
 
 
@@ -41,8 +39,8 @@ class Experiment(NamedTuple):
     gains: Gains
 
     def loop_params(self) -> LoopParams:
-        """The loop's numeric parameters: the gains and the settings' kappa."""
-        return LoopParams(gains=self.gains, kappa=jnp.asarray(self.settings.kappa))
+        """The loop's numeric parameters (the learner's are in its state)."""
+        return LoopParams(gains=self.gains)
 
 
 def experiment(settings: Settings | None = None) -> Experiment:

@@ -1,11 +1,11 @@
 """Hyperparameter sweeps over whole closed-loop runs: ``python -m sweeps.grid`` (``jlwpr-grid``).
 
 Runs a grid (default) or a random search (``--random N``) over ``w_gen``, ``init_D`` (a scalar
-or ``q:qd:qdd`` block values, normalised units), ``init_alpha``, and optionally ``penalty``, the
-prior kind and its strength ``kappa``; every configuration runs the closed loop of the paper's
-protocol (``--task loop``, ``--stage`` for one stage) or the learner alone on a recorded CT
-stream (``--task stream``), all configurations of a prior kind as one compiled ``vmap``, its
-configuration axis sharded over all JAX devices. Writes to ``--out`` (default
+or ``q:qd:qdd`` block values, normalised units), ``init_alpha``, and optionally ``penalty`` and
+the prior's strength ``kappa``, for each of the ``--controllers`` (as in ``sweeps.paper``);
+every configuration runs the closed loop of ``--protocol`` (``--task loop``, ``--stage`` for
+one stage) or the learner alone on a recorded CT stream (``--task stream``), all configurations
+of a controller as one compiled ``vmap``, its configuration axis sharded over all JAX devices. Writes to ``--out`` (default
 ``results/sweep``): ``sweep.jsonl`` (resumable: rerunning skips what is there), ``sweep.csv``,
 ``sweep.json``, ``best_config.json`` (for ``python -m sweeps.paper --config``), heatmaps and the
 sensitivity plot. Details: `sweeps.sweep`.
@@ -24,21 +24,14 @@ import os
 import sys
 import time
 
+from sweeps import cli
+from sweeps.cli import floats as _floats
+
 DEFAULT_GRID = dict(
     w_gen="0.05,0.1,0.2",
     init_D="0.5:12.5:0.125,2:50:0.5,8:200:2",  # the default (2:50:0.5) x 1/4, 1, 4
     init_alpha="1,10,100",
 )
-
-
-def _floats(text: str) -> list[float]:
-    try:
-        out = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
-    if not out:
-        raise argparse.ArgumentTypeError(f"expected at least one number, got {text!r}")
-    return out
 
 
 def _positive_int(text: str) -> int:
@@ -61,14 +54,19 @@ def _positive_float(text: str) -> float:
     return x
 
 
-def _priors(text: str) -> list[str]:
+def _controllers(text: str) -> list[tuple[str, str]]:
+    """``--controllers``: at least one, as (prior, mode) pairs (`sweeps.cli.controller_names`)."""
     from dynamics.priors import PRIOR_KINDS
+    from sweeps.settings import InputError
 
-    out = list(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
-    if not out or any(v not in PRIOR_KINDS for v in out):
-        raise argparse.ArgumentTypeError(f"expected comma-separated prior kinds of "
-                                         f"{PRIOR_KINDS}, got {text!r}")
-    return out
+    try:
+        names = cli.controller_names(text)
+    except InputError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    if not names:
+        raise argparse.ArgumentTypeError(
+            cli.CONTROLLERS_EXPECTED.format(kinds=PRIOR_KINDS) + f", got {text!r}")
+    return [cli.split_controller(n) for n in names]
 
 
 def _env_int(name: str) -> int | None:
@@ -93,11 +91,12 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m sweeps.grid", description=__doc__.split("\n")[0])
     p.add_argument("--task", choices=("loop", "stream"), default="loop",
                    help="closed loop (default) or the learner alone on a recorded CT stream")
-    p.add_argument("--protocol", choices=("smoke", "quick", "full"), default="quick",
-                   help="cycle counts of Table 1's protocol (quick: 3 slow + 5 fast cycles)")
+    cli.add_protocol(p, "cycle counts of Table 1's protocol (quick: 3 slow + 5 fast cycles)")
     p.add_argument("--stage", choices=("both", "slow", "fast"), default="both")
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
-    p.add_argument("--mode", choices=("taylor", "residual"), default="taylor")
+    p.add_argument("--controllers", type=_controllers, default=[("full", "taylor")],
+                   help="comma-separated LWPR controllers, each swept: prior kinds (full, rbd, "
+                        "gravity, none), suffix -residual for the residual mode (default: full)")
+    cli.add_plant_and_friction(p)
     p.add_argument("--w-gen", type=_floats, default=None, help=f"default {DEFAULT_GRID['w_gen']}")
     p.add_argument("--init-D", type=_init_Ds, default=None,
                    help=f"default {DEFAULT_GRID['init_D']}")
@@ -105,8 +104,6 @@ def parse_args(argv=None):
                    help=f"default {DEFAULT_GRID['init_alpha']}")
     p.add_argument("--penalty", type=_floats, default=None, help="default: the base settings'")
     p.add_argument("--kappa", type=_floats, default=None, help="default: the base settings'")
-    p.add_argument("--prior", type=_priors, default=["full"],
-                   help="comma-separated prior kinds (full, rbd, gravity, none)")
     p.add_argument("--random", type=_positive_int, default=None, metavar="N",
                    help="random search of N configurations instead of the grid")
     p.add_argument("--seed", type=int, default=0)
@@ -115,9 +112,6 @@ def parse_args(argv=None):
                         "device count; bounds memory); default: one per device on a CPU, "
                         "8 per device on an accelerator")
     p.add_argument("--config", default=None, help="base settings JSON (sweeps.settings)")
-    p.add_argument("--friction", choices=("rtb", "eq9", "none"), default=None,
-                   help="friction reading of the robot, the priors and CT (sweeps.settings); "
-                        "overrides the --config file's (default there: rtb)")
     p.add_argument("--out", default=os.path.join("results", "sweep"))
     p.add_argument("--fresh", action="store_true", help="discard the results in --out")
     p.add_argument("--diverge-at", type=_positive_float, default=None,
@@ -158,22 +152,21 @@ def configurations(args) -> list[dict]:
     """The configurations the arguments ask for."""
     from sweeps.sweep.space import grid, random_search
 
-    priors = args.prior
     if args.random is not None:
         axes = ["w_gen", "init_D", "init_alpha"] + [
             a for a in ("penalty", "kappa") if getattr(args, a) is not None]
-        return random_search(args.random, args.seed, axes=axes, priors=priors)
+        return random_search(args.random, args.seed, axes=axes, controllers=args.controllers)
     axes = dict(
         w_gen=_floats(DEFAULT_GRID["w_gen"]) if args.w_gen is None else args.w_gen,
         init_D=_init_Ds(DEFAULT_GRID["init_D"]) if args.init_D is None else args.init_D,
         init_alpha=(_floats(DEFAULT_GRID["init_alpha"]) if args.init_alpha is None
                     else args.init_alpha),
-        prior=priors,
     )
     for a in ("penalty", "kappa"):
         if getattr(args, a) is not None:
             axes[a] = getattr(args, a)
-    return grid(**axes)
+    return [c for prior, mode in args.controllers
+            for c in grid(**axes, prior=[prior], mode=[mode])]
 
 
 def run(args) -> dict | None:
@@ -195,7 +188,7 @@ def run(args) -> dict | None:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
     from sweeps.experiment import experiment
-    from sweeps.settings import InputError, Settings
+    from sweeps.settings import InputError
     from sweeps.sweep import report as rep
     from sweeps.sweep.results import sweep_lock
     from sweeps.sweep.run import run_sweep
@@ -203,10 +196,9 @@ def run(args) -> dict | None:
     from sweeps.sweep.task import protocol_task
 
     t0 = time.time()
-    overrides = {"friction": args.friction} if args.friction else None
-    settings = Settings.from_json(args.config, overrides).check(args.config)
+    settings = cli.settings(args)
     task = protocol_task(args.protocol, args.stage, kind=args.task, plant=args.plant,
-                         mode=args.mode, diverge_at=args.diverge_at)
+                         diverge_at=args.diverge_at)
     try:
         cfgs = configurations(args)
     except ValueError as err:
@@ -230,10 +222,10 @@ def run(args) -> dict | None:
     units = task.units
     summary["markdown"] = rep.top_table(res.rows, task.stages, units)
     if not args.no_figures:
-        for prior in dict.fromkeys(r["prior"] for r in res.rows):
-            rows = [r for r in res.rows if r["prior"] == prior]
-            rep.fig_heatmaps(os.path.join(args.out, f"heatmap_{prior}.png"), rows, units,
-                             f"{task.kind}, {'+'.join(task.stages)}, prior {prior}")
+        for name in dict.fromkeys(map(rep.controller_of, res.rows)):
+            rows = [r for r in res.rows if rep.controller_of(r) == name]
+            rep.fig_heatmaps(os.path.join(args.out, f"heatmap_{name}.png"), rows, units,
+                             f"{task.kind}, {'+'.join(task.stages)}, {name}")
         rep.fig_sensitivity(os.path.join(args.out, "sensitivity.png"), res.rows, task.stages,
                             units)
     return summary
@@ -244,8 +236,8 @@ def print_summary(summary: dict, out: str) -> None:
     n, c = summary["n_configs"], summary["n_computed"]
     print(f"{n} configurations ({c} computed now, {n - c} from the results file), "
           f"{summary['n_diverged']} diverged")
-    for prior, t in summary["compile_s"].items():
-        print(f"compile ({prior}): {t:.1f} s")
+    for name, t in summary["compile_s"].items():
+        print(f"compile ({name}): {t:.1f} s")
     if "throughput" in summary:
         print(f"run {summary['run_s']:.1f} s: {summary['throughput']:.2f} configuration x "
               f"simulated seconds per wall second on {summary['backend']} "
@@ -255,7 +247,9 @@ def print_summary(summary: dict, out: str) -> None:
         print(f"best score {best['score']:.4g} against the default's {default['score']:.4g} "
               f"({best['score'] / default['score']:.2f} of it)")
     if best is not None:
-        ctrl = best["prior"] + ("-residual" if summary["meta"]["task"]["mode"] == "residual" else "")
+        from sweeps.sweep.report import controller_of
+
+        ctrl = controller_of(best)
         print(f"best configuration: {os.path.join(out, 'best_config.json')} "
               f"(python -m sweeps.paper --config {os.path.join(out, 'best_config.json')} "
               f"--controllers {ctrl})")

@@ -1,7 +1,9 @@
-"""Reproduce the paper's Tables 1 and 2 and Fig. 2: ``python -m sweeps.paper [--quick]``.
+"""Reproduce the paper's Tables 1 and 2 and Fig. 2: ``python -m sweeps.paper [--protocol full]``.
 
-Runs CT and the LWPR controllers (full, gravity and no prior; the full prior in the residual mode)
-on the slow then the fast asterisk, learning online at 400 Hz, and writes to ``--out``:
+Runs CT and the LWPR controllers (``--controllers``, default: full, gravity and no prior; the full
+prior in the residual mode) on the slow then the fast asterisk for the training times of
+``--protocol`` (quick by default; full: the paper's), learning online at 400 Hz, and writes to
+``--out``:
 ``table1.md/.csv/.json``, ``table2.*``, ``fig2_asterisk.png``, ``learning_curves_table{1,2}.png``,
 ``rfs.png``, ``summary.json`` (settings, runtimes, all per-cycle RMS curves, and ``shape``: for
 each claim of the paper whether it holds, ours and the paper's numbers, `sweeps.report.shape`).
@@ -20,52 +22,30 @@ status is 1.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import sys
 import time
+from typing import Any, NamedTuple
+
+from sweeps import cli
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m sweeps.paper", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true",
-                   help="shortened protocol (slow 21.6/32.4 s, fast 4.32/6.48 s of training)")
-    p.add_argument("--smoke", action="store_true",
-                   help="a minimal protocol for tests (1 slow + 1 fast training cycle)")
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
-    p.add_argument("--friction", choices=("rtb", "eq9", "none"), default=None,
-                   help="reading of the paper's friction (eq. 9) for the robot, the priors and "
-                        "CT: rtb (RTB's rne, |G| Tc and G^2 B at the joint), eq9 (RTB's Tc and B "
-                        "as they stand), none; overrides the settings file (default there: rtb)")
+    cli.add_protocol(p, "training times: quick (slow 21.6/32.4 s, fast 4.32/6.48 s; the "
+                        "default), full (the paper's 90/150 s and 45/60 s), smoke (tests: one "
+                        "slow and one fast training cycle)")
+    cli.add_controllers(p, "full,gravity,none,full-residual",
+                        "comma-separated LWPR controllers, CT always runs: prior kinds (full, "
+                        "rbd, gravity, none), suffix -residual for the residual mode")
+    cli.add_plant_and_friction(p)
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
-    p.add_argument("--controllers", default="full,gravity,none,full-residual",
-                   help="comma-separated LWPR priors (full, rbd, gravity, none; "
-                        "suffix -residual for the residual mode)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
-
-
-MODES = ("taylor", "residual")
-
-
-def controller_names(text: str) -> list[str]:
-    """The LWPR controllers of ``--controllers`` (``prior`` or ``prior-residual``), validated.
-
-    Raises:
-      InputError: on an unknown prior kind or mode.
-    """
-    from dynamics.priors import PRIOR_KINDS
-    from sweeps.settings import InputError
-
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    for n in names:
-        prior, _, mode = n.partition("-")
-        if prior not in PRIOR_KINDS or (mode or "taylor") not in MODES:
-            raise InputError(f"unknown controller {n!r} in --controllers: a prior kind of "
-                             f"{PRIOR_KINDS}, optionally with the suffix -residual")
-    return list(dict.fromkeys(names))
 
 
 def check_out(path: str) -> None:
@@ -93,22 +73,21 @@ def prepare(args):
     Raises:
       InputError: on a bad setting, controller name or results folder.
     """
-    from sweeps.settings import Settings
-
-    overrides = {"friction": args.friction} if args.friction else None
-    settings = Settings.from_json(args.config, overrides).check(args.config)
-    controller_names(args.controllers)
+    settings = cli.settings(args)
+    cli.controller_names(args.controllers)
     check_out(args.out)
     return settings
 
 
-def _loop_configs(names, plant):
+def loop_configs(names, plant: str) -> list:
+    """CT, then the LWPR controllers ``names`` (`sweeps.cli.controller_names`) on ``plant``, as
+    `sweeps.closed_loop.LoopConfig`."""
     from sweeps.closed_loop import LoopConfig
 
     cfgs = [LoopConfig(controller="ct", plant=plant)]
     for n in names:
-        prior, _, mode = n.partition("-")
-        cfgs.append(LoopConfig(controller="lwpr", prior=prior, mode=mode or "taylor", plant=plant))
+        prior, mode = cli.split_controller(n)
+        cfgs.append(LoopConfig(controller="lwpr", prior=prior, mode=mode, plant=plant))
     return cfgs
 
 
@@ -133,6 +112,35 @@ def write_outputs(out: str, protocols, results: dict, summary: dict) -> list[str
     return mds
 
 
+@dataclasses.dataclass
+class Collected:
+    """What the controllers run so far produced; the summary and the figures read it."""
+
+    results: dict  #: table -> controller -> {"slow", "fast"}: (cycles, n) RMS (deg).
+    rfs: dict = dataclasses.field(default_factory=dict)  #: learner -> (samples, n) RFs.
+    t_switch: dict = dataclasses.field(default_factory=dict)  #: learner -> time of fast (s).
+    qlogs: dict = dataclasses.field(default_factory=dict)  #: label -> (T, n) joint positions.
+    timing: dict = dataclasses.field(default_factory=dict)  #: controller -> times (s).
+    room: dict = dataclasses.field(default_factory=dict)  #: learner -> refused RFs, capacity.
+
+
+class Stages(NamedTuple):
+    """One controller's closed loop and what its stages share (`sweeps.protocol.run_stage`)."""
+
+    loop: Any
+    exp: Any
+    params: Any
+    chunk: int  #: control steps per jitted call: one fast cycle, a fifth of a slow one.
+    bar: Any
+
+    def run(self, state, stage: str, n_cycles: int, **kw):
+        from sweeps import protocol as proto
+
+        return proto.run_stage(self.loop, self.exp.model, self.params, state,
+                               self.exp.refs[stage], n_cycles, chunk=self.chunk,
+                               progress=self.bar, **kw)
+
+
 def run(args) -> dict:
     """Run the experiment of ``args`` (see `parse_args`); returns the summary dict.
 
@@ -148,131 +156,159 @@ def run(args) -> dict:
     configure(threads=1)  # single closed loops: one intra-op thread (unless NPROC is set)
     t_start = time.time()
     settings = prepare(args)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
     from tqdm.auto import tqdm
 
-    from sweeps import protocol as proto
-    from sweeps import report
-    from sweeps.closed_loop import Reference, make_closed_loop
     from sweeps.experiment import experiment
-    from sweeps.settings import init_lwpr
-    from sweeps.trajectory import tool_position
+    from sweeps.protocol import PROTOCOLS
 
     exp = experiment(settings)
-    robot, model, refs, t_cycle = exp.robot, exp.model, exp.refs, exp.t_cycle
-    slow, fast, slow_path = exp.traj["slow"], exp.traj["fast"], exp.paths["slow"]
-    norm_in, norm_out, gains = exp.norm_in, exp.norm_out, exp.gains
-    params = exp.loop_params()
-    dt = 1.0 / 400.0
-    kind = "smoke" if args.smoke else "quick" if args.quick else "full"
-    protocols = proto.PROTOCOLS[kind]
-    (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
-    chunk = fast.q.shape[0]
-    names = controller_names(args.controllers)
-    cfgs = _loop_configs(names, args.plant)
-
-    total = 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
-    bar = tqdm(total=total, unit="cycle", disable=args.no_progress, file=sys.stdout)
-    results = {p.name: {} for p in protocols}
-    rfs, t_switch, qlogs, timing, room = {}, {}, {}, {}, {}
-
-    def summary(complete: bool) -> dict:
-        return dict(
-            protocol=kind, plant=args.plant, friction=settings.friction,
-            settings=settings.to_dict(), complete=complete,
-            controllers=[c.name for c in cfgs], done=list(timing),
-            protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
-                                    eval_cycles=p.eval_cycles()) for p in protocols},
-            gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
-            norm_in=norm_in.tolist(), norm_out=norm_out.tolist(),
-            timing=timing, total_wall_s=time.time() - t_start,
-            rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
-                          for k, r in results[p.name].items()} for p in protocols},
-            final_rfs={k: np.asarray(v[-1]).tolist() for k, v in rfs.items()},
-            room=room,
-            machine=dict(python=platform.python_version(), jax=jax.__version__,
-                         cpus=os.cpu_count(), backend=jax.default_backend()),
-        )
-
+    protocols = PROTOCOLS[args.protocol]
+    cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
+    got = Collected(results={p.name: {} for p in protocols})
+    bar = tqdm(total=total_cycles(cfgs, protocols), unit="cycle", disable=args.no_progress,
+               file=sys.stdout)
     for cfg in cfgs:
-        name = cfg.name
-        bar.set_description(name)
-        loop = make_closed_loop(robot, cfg)
-        lw = init_lwpr(settings, norm_in, norm_out) if cfg.controller == "lwpr" else None
-        state0 = loop.init(slow.q[0], jnp.zeros(6), lw)
-        t0 = time.time()
-        compiled = loop.run.lower(model, params, state0, Reference(*(a[:chunk] for a in refs["slow"])))
-        compiled.compile()
-        t_compile = time.time() - t0
-        t0 = time.time()
-        if cfg.controller == "ct":
-            _, rs = proto.run_stage(loop, model, params, state0, refs["slow"], 1, keep=(0,),
-                                    chunk=chunk, progress=bar)
-            st = loop.init(fast.q[0], jnp.zeros(6), None)
-            _, rf = proto.run_stage(loop, model, params, st, refs["fast"], 1, chunk=chunk,
-                                    progress=bar)
-            for p in protocols:
-                results[p.name][name] = {"slow": rs.rms, "fast": rf.rms}
-            qlogs[name] = rs.q_logs[0]
-            sim = t_cycle["slow"] + t_cycle["fast"]
-        else:
-            keep = (0, s1 - 1)
-            state, ra = proto.run_stage(loop, model, params, state0, refs["slow"], s1, keep=keep,
-                                        chunk=chunk, progress=bar)
-            branch = state
-            if s2 > s1:
-                state, rb = proto.run_stage(loop, model, params, state, refs["slow"], s2 - s1,
-                                            chunk=chunk, progress=bar)
-                slow_rms = np.concatenate([ra.rms, rb.rms])
-                slow_rfs = np.concatenate([ra.n_rfs, rb.n_rfs])
-            else:
-                slow_rms, slow_rfs = ra.rms, ra.n_rfs
-            end_a, fa = proto.run_stage(loop, model, params, branch, refs["fast"], f1,
-                                        chunk=chunk, progress=bar)
-            end_b, fb = proto.run_stage(loop, model, params, state, refs["fast"], f2,
-                                        chunk=chunk, progress=bar)
-            ends = (end_a.lwpr, end_b.lwpr)
-            room[name] = dict(
-                refused=np.maximum(*(np.asarray(e.n_refused) for e in ends)).tolist(),
-                capacity=max(e.config.capacity for e in ends),
-                capacity_limit=ends[0].config.capacity_limit,
-            )
-            results[protocols[0].name][name] = {"slow": ra.rms, "fast": fa.rms}
-            results[protocols[1].name][name] = {"slow": slow_rms[:s2], "fast": fb.rms}
-            rfs[name] = np.concatenate([slow_rfs, fb.n_rfs])
-            t_switch[name] = s2 * t_cycle["slow"]
-            qlogs[name + ":initial"] = ra.q_logs[0]
-            qlogs[name + ":trained"] = ra.q_logs[s1 - 1]
-            sim = max(s1, s2) * t_cycle["slow"] + (f1 + f2) * t_cycle["fast"]
-        wall = time.time() - t0
-        timing[name] = dict(compile_s=t_compile, run_s=wall, sim_s=sim, realtime=sim / wall)
-        write_outputs(args.out, protocols, results, summary(complete=False))
+        bar.set_description(cfg.name)
+        run_controller(exp, cfg, protocols, got, bar)
+        write_outputs(args.out, protocols, got.results,
+                      summary_of(args, exp, cfgs, protocols, got, t_start, complete=False))
     bar.close()
-
     if not args.no_figures:
-        curves = {}
-        main = "lwpr-full"
-        if "ct" in qlogs:
-            curves["CT"] = np.asarray(tool_position(robot, qlogs["ct"]))
-        if main + ":initial" in qlogs:
-            curves["LWPR full prior, initial"] = np.asarray(tool_position(robot, qlogs[main + ":initial"]))
-            curves[f"LWPR full prior, {protocols[0].slow_train_s:g} s"] = np.asarray(
-                tool_position(robot, qlogs[main + ":trained"]))
-        report.fig_asterisk(os.path.join(args.out, "fig2_asterisk.png"), slow_path.p, curves,
-                            "Fig. 2: slow asterisk, task space")
-        for p in protocols:
-            lw_curves = {k: v for k, v in results[p.name].items() if k != "ct"}
-            report.fig_learning_curves(os.path.join(args.out, f"learning_curves_{p.name}.png"),
-                                       lw_curves, t_cycle, results[p.name].get("ct"),
-                                       f"Learning curves ({p.name} protocol)")
-        if rfs:
-            report.fig_rfs(os.path.join(args.out, "rfs.png"), rfs, 40 * dt, t_switch,
-                           "RFs over time (slow, then fast at the dotted line)")
-    final = summary(complete=True)
-    mds = write_outputs(args.out, protocols, results, final)
-    return dict(final, markdown=mds)
+        write_figures(args.out, exp, protocols, got)
+    final = summary_of(args, exp, cfgs, protocols, got, t_start, complete=True)
+    return dict(final, markdown=write_outputs(args.out, protocols, got.results, final))
+
+
+def total_cycles(cfgs, protocols) -> int:
+    """Cycles the run simulates: one slow and one fast for CT, the longer slow stage of the two
+    tables and both fast stages for each learner (module docstring)."""
+    (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
+    return 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
+
+
+def run_controller(exp, cfg, protocols, got: Collected, bar) -> None:
+    """Compile and run one controller (`run_ct` or `run_learner`); its results into ``got``."""
+    import jax.numpy as jnp
+
+    from sweeps.closed_loop import Reference, make_closed_loop
+    from sweeps.settings import init_lwpr
+
+    loop = make_closed_loop(exp.robot, cfg)
+    lw = init_lwpr(exp.settings, exp.norm_in, exp.norm_out) if cfg.controller == "lwpr" else None
+    state0 = loop.init(exp.traj["slow"].q[0], jnp.zeros(exp.robot.n), lw)
+    stages = Stages(loop, exp, exp.loop_params(), exp.traj["fast"].q.shape[0], bar)
+    t0 = time.time()
+    first = Reference(*(a[: stages.chunk] for a in exp.refs["slow"]))
+    loop.run.lower(exp.model, stages.params, state0, first).compile()
+    t_compile = time.time() - t0
+    t0 = time.time()
+    sim = (run_ct if cfg.controller == "ct" else run_learner)(stages, state0, cfg.name,
+                                                              protocols, got)
+    wall = time.time() - t0
+    got.timing[cfg.name] = dict(compile_s=t_compile, run_s=wall, sim_s=sim, realtime=sim / wall)
+
+
+def run_ct(stages: Stages, state0, name: str, protocols, got: Collected) -> float:
+    """CT: one slow and one fast cycle, each from rest on its reference (no learning: its
+    cycles are alike; spec `experiment.md` section 6); returns the simulated time (s)."""
+    import jax.numpy as jnp
+
+    exp = stages.exp
+    _, rs = stages.run(state0, "slow", 1, keep=(0,))
+    _, rf = stages.run(stages.loop.init(exp.traj["fast"].q[0], jnp.zeros(exp.robot.n), None),
+                       "fast", 1)
+    for p in protocols:
+        got.results[p.name][name] = {"slow": rs.rms, "fast": rf.rms}
+    got.qlogs[name] = rs.q_logs[0]
+    return exp.t_cycle["slow"] + exp.t_cycle["fast"]
+
+
+def run_learner(stages: Stages, state0, name: str, protocols, got: Collected) -> float:
+    """A learner through both tables' protocols in one slow run (module docstring): slow for
+    Table 1's cycles, branched to Table 1's fast stage, slow on to Table 2's cycles, then
+    Table 2's fast stage; returns the simulated time (s)."""
+    import numpy as np
+
+    (s1, f1), (s2, f2) = (p.n_cycles() for p in protocols)
+    exp = stages.exp
+    state, ra = stages.run(state0, "slow", s1, keep=(0, s1 - 1))
+    branch = state
+    slow_rms, slow_rfs = ra.rms, ra.n_rfs
+    if s2 > s1:
+        state, rb = stages.run(state, "slow", s2 - s1)
+        slow_rms = np.concatenate([ra.rms, rb.rms])
+        slow_rfs = np.concatenate([ra.n_rfs, rb.n_rfs])
+    end_a, fa = stages.run(branch, "fast", f1)
+    end_b, fb = stages.run(state, "fast", f2)
+    ends = (end_a.lwpr, end_b.lwpr)
+    got.room[name] = dict(
+        refused=np.maximum(*(np.asarray(e.n_refused) for e in ends)).tolist(),
+        capacity=max(e.config.capacity for e in ends),
+        capacity_limit=ends[0].config.capacity_limit,
+    )
+    got.results[protocols[0].name][name] = {"slow": ra.rms, "fast": fa.rms}
+    got.results[protocols[1].name][name] = {"slow": slow_rms[:s2], "fast": fb.rms}
+    got.rfs[name] = np.concatenate([slow_rfs, fb.n_rfs])
+    got.t_switch[name] = s2 * exp.t_cycle["slow"]
+    got.qlogs[name + ":initial"] = ra.q_logs[0]
+    got.qlogs[name + ":trained"] = ra.q_logs[s1 - 1]
+    return max(s1, s2) * exp.t_cycle["slow"] + (f1 + f2) * exp.t_cycle["fast"]
+
+
+def summary_of(args, exp, cfgs, protocols, got: Collected, t_start: float,
+               complete: bool) -> dict:
+    """``summary.json`` of the controllers run so far (`write_outputs` adds the tables)."""
+    import jax
+    import numpy as np
+
+    settings, gains = exp.settings, exp.gains
+    return dict(
+        protocol=args.protocol, plant=args.plant, friction=settings.friction,
+        settings=settings.to_dict(), complete=complete,
+        controllers=[c.name for c in cfgs], done=list(got.timing),
+        protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
+                                eval_cycles=p.eval_cycles()) for p in protocols},
+        gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
+        norm_in=exp.norm_in.tolist(), norm_out=exp.norm_out.tolist(),
+        timing=got.timing, total_wall_s=time.time() - t_start,
+        rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
+                      for k, r in got.results[p.name].items()} for p in protocols},
+        final_rfs={k: np.asarray(v[-1]).tolist() for k, v in got.rfs.items()},
+        room=got.room,
+        machine=dict(python=platform.python_version(), jax=jax.__version__,
+                     cpus=os.cpu_count(), backend=jax.default_backend()),
+    )
+
+
+def write_figures(out: str, exp, protocols, got: Collected) -> None:
+    """Fig. 2 (the slow asterisk in task space: CT and the full-prior learner before and after
+    Table 1's slow training), the learning curves per table and the RFs over time."""
+    import numpy as np
+
+    from sweeps import report
+    from sweeps.closed_loop import DT_CONTROL
+    from sweeps.protocol import RF_EVERY
+    from sweeps.trajectory import tool_position
+
+    def tool(label):
+        return np.asarray(tool_position(exp.robot, got.qlogs[label]))
+
+    curves, main = {}, "lwpr-full"
+    if "ct" in got.qlogs:
+        curves["CT"] = tool("ct")
+    if main + ":initial" in got.qlogs:
+        curves["LWPR full prior, initial"] = tool(main + ":initial")
+        curves[f"LWPR full prior, {protocols[0].slow_train_s:g} s"] = tool(main + ":trained")
+    report.fig_asterisk(os.path.join(out, "fig2_asterisk.png"), exp.paths["slow"].p, curves,
+                        "Fig. 2: slow asterisk, task space")
+    for p in protocols:
+        lw_curves = {k: v for k, v in got.results[p.name].items() if k != "ct"}
+        report.fig_learning_curves(os.path.join(out, f"learning_curves_{p.name}.png"),
+                                   lw_curves, exp.t_cycle, got.results[p.name].get("ct"),
+                                   f"Learning curves ({p.name} protocol)")
+    if got.rfs:
+        report.fig_rfs(os.path.join(out, "rfs.png"), got.rfs, RF_EVERY * DT_CONTROL,
+                       got.t_switch, "RFs over time (slow, then fast at the dotted line)")
 
 
 def print_summary(summary: dict) -> None:

@@ -51,9 +51,9 @@ class Protocol:
 
 TABLE1 = Protocol("table1", 90.0, 45.0)
 TABLE2 = Protocol("table2", 150.0, 60.0)
-QUICK1 = Protocol("table1", 21.6, 4.32)  # --quick: 2 slow + 2 fast training cycles
-QUICK2 = Protocol("table2", 32.4, 6.48)  # --quick: 3 slow + 3 fast training cycles
-SMOKE1 = Protocol("table1", 10.8, 2.16)  # --smoke (tests): 1 slow + 1 fast training cycle
+QUICK1 = Protocol("table1", 21.6, 4.32)  # --protocol quick: 2 slow + 2 fast training cycles
+QUICK2 = Protocol("table2", 32.4, 6.48)  # --protocol quick: 3 slow + 3 fast training cycles
+SMOKE1 = Protocol("table1", 10.8, 2.16)  # --protocol smoke (tests): 1 + 1 training cycles
 SMOKE2 = Protocol("table2", 10.8, 2.16)
 PROTOCOLS = {"full": (TABLE1, TABLE2), "quick": (QUICK1, QUICK2), "smoke": (SMOKE1, SMOKE2)}
 
@@ -84,6 +84,10 @@ def rms_deg(q, q_ref) -> np.ndarray:
     return np.sqrt(np.mean(e**2, axis=0))
 
 
+RF_EVERY = 40
+"""Control steps between two samples of the RF counts in `StageResult.n_rfs` (0.1 s)."""
+
+
 class StageResult(NamedTuple):
     """Per-cycle results of one stage (one trajectory)."""
 
@@ -112,7 +116,7 @@ def run_stage(
     n_cycles: int,
     *,
     keep=(),
-    rf_every: int = 40,
+    rf_every: int = RF_EVERY,
     chunk: int | None = None,
     progress=None,
 ) -> tuple[LoopState, StageResult]:

@@ -69,7 +69,8 @@ class Settings:
         None (the default) is the friction reading's calibrated value, `OMEGA_DEFAULTS`
         (resolved at construction: ``dataclasses.replace(s, friction=...)`` keeps the old
         omega, ``Settings.from_dict({**d, "friction": ...})`` takes the new default).
-      kappa: pseudo-count of the prior's Taylor model in a new RF.
+      kappa: pseudo-count of the prior's Taylor model in a new RF, the learner's hyperparameter
+        (`jlwpr.LWPRParams`, `lwpr_params`).
       capacity: RF slots per output.
       active_size: RFs visited per update/prediction (top-k of the activations).
       max_reg: PLS directions per RF.
@@ -301,7 +302,7 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
     hyper["init_D"] = expand_init_D(hyper["init_D"], n)
     return jlwpr.make_params(
         3 * n, n, diag_only=True, norm_in=np.asarray(norm_in), norm_out=np.asarray(norm_out),
-        dtype=settings.dtype, **hyper,
+        dtype=settings.dtype, kappa=settings.kappa, **hyper,
     )
 
 

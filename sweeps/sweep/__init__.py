@@ -22,8 +22,8 @@ from sweeps.sweep.scoring import best_row, make_row
 from sweeps.sweep.space import (
     AXES,
     RANDOM_RANGES,
+    STATIC,
     TRACED,
-    Hyper,
     complete,
     config_key,
     default_config,
@@ -49,9 +49,9 @@ from sweeps.sweep.task import (
 __all__ = [
     "AXES",
     "Batched",
-    "Hyper",
     "Metrics",
     "RANDOM_RANGES",
+    "STATIC",
     "Stream",
     "SweepResult",
     "TASKS",

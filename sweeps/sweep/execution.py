@@ -1,6 +1,6 @@
 """Sharded execution: every configuration of a prior kind through one compiled program.
 
-Configurations are grouped by prior kind; each group runs in chunks of a fixed size (the last
+Configurations are grouped by controller (their static axes, prior kind and mode); each group runs in chunks of a fixed size (the last
 one padded), every chunk one call of the same compiled ``jit(vmap(run_one))`` whose
 configuration axis is split over all `jax.devices()` by a 1-D mesh (`NamedSharding`), so one
 command uses every device of a machine (and of all processes after `jax.distributed`).
@@ -16,10 +16,12 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jlwpr import LWPRParams
+from sweeps.cli import controller_name
 from sweeps.experiment import Experiment
 from sweeps.sweep import task as sweep_task
 from sweeps.sweep.scoring import make_row
-from sweeps.sweep.space import Hyper, pack
+from sweeps.sweep.space import STATIC, pack
 from sweeps.sweep.task import Metrics, Stream, Task, record_stream
 
 
@@ -32,12 +34,13 @@ def config_mesh(devices=None) -> Mesh:
 class Batched(NamedTuple):
     """A compiled sweep function over chunks of ``size`` configurations."""
 
-    call: Callable[[Hyper], Metrics]  #: numpy Hyper (size, ...) -> numpy Metrics.
+    call: Callable[[LWPRParams], Metrics]  #: stacked (size, ...) numpy -> numpy Metrics.
     size: int
     compile_s: float
 
 
-def compile_batched(run_one: Callable[[Hyper], Metrics], example: Hyper, mesh: Mesh) -> Batched:
+def compile_batched(run_one: Callable[[LWPRParams], Metrics], example: LWPRParams,
+                    mesh: Mesh) -> Batched:
     """``jit(vmap(run_one))`` with the configuration axis sharded over ``mesh``, compiled once.
 
     ``example`` fixes the chunk size (a multiple of the mesh size). Inputs are placed with
@@ -50,7 +53,7 @@ def compile_batched(run_one: Callable[[Hyper], Metrics], example: Hyper, mesh: M
     sh = NamedSharding(mesh, PartitionSpec("config"))
     fn = jax.jit(jax.vmap(run_one), in_shardings=sh, out_shardings=sh)
 
-    def place(h: Hyper) -> Hyper:
+    def place(h: LWPRParams) -> LWPRParams:
         return jax.tree_util.tree_map(
             lambda a: jax.make_array_from_callback(np.shape(a), sh, lambda i, a=a: a[i]), h
         )
@@ -59,7 +62,7 @@ def compile_batched(run_one: Callable[[Hyper], Metrics], example: Hyper, mesh: M
     compiled = fn.lower(place(example)).compile()
     compile_s = time.perf_counter() - t0
 
-    def call(h: Hyper) -> Metrics:
+    def call(h: LWPRParams) -> Metrics:
         out = compiled(place(h))
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
@@ -80,12 +83,12 @@ def evaluate(exp: Experiment, task: Task, cfgs: Sequence[dict[str, Any]], *, chu
              progress: Any = None) -> tuple[list[dict[str, Any]], dict[str, float]]:
     """Run complete configurations (every axis set) and return their rows, in order.
 
-    Configurations are grouped by prior (one compilation per group), then run in chunks of
+    Configurations are grouped by controller (one compilation per group), then run in chunks of
     ``chunk`` rounded up to a multiple of the device count. ``on_chunk(rows)`` is called after
     every chunk with its rows (the resumable results file appends them).
 
     Returns:
-      (rows, compile_s per prior).
+      (rows, compile_s per controller, `sweeps.cli.controller_name`).
     """
     mesh = config_mesh() if mesh is None else mesh
     size = max(1, -(-chunk // mesh.size)) * mesh.size
@@ -93,8 +96,9 @@ def evaluate(exp: Experiment, task: Task, cfgs: Sequence[dict[str, Any]], *, chu
         stream = record_stream(exp, task)
     rows: list[dict[str, Any] | None] = [None] * len(cfgs)
     compile_s: dict[str, float] = {}
-    for prior in dict.fromkeys(c["prior"] for c in cfgs):
-        idx = [i for i, c in enumerate(cfgs) if c["prior"] == prior]
+    for static in dict.fromkeys(tuple(c[k] for k in STATIC) for c in cfgs):
+        idx = [i for i, c in enumerate(cfgs) if tuple(c[k] for k in STATIC) == static]
+        prior, mode = static
         hyper = pack(exp, [cfgs[i] for i in idx])
         batched = None
         for start in range(0, len(idx), size):
@@ -102,9 +106,9 @@ def evaluate(exp: Experiment, task: Task, cfgs: Sequence[dict[str, Any]], *, chu
             padded = np.concatenate([part, np.full(size - len(part), part[-1])])
             h = _take(hyper, padded)
             if batched is None:
-                run_one = sweep_task.make_run_one(exp, task, prior, stream)
+                run_one = sweep_task.make_run_one(exp, task, prior, stream, mode)
                 batched = compile_batched(run_one, h, mesh)
-                compile_s[prior] = batched.compile_s
+                compile_s[controller_name(prior, mode)] = batched.compile_s
             out = batched.call(h)
             new = []
             for j, p in enumerate(part):

@@ -4,7 +4,7 @@
 - ``sweep.json``: the task, the base settings, timings, every row, the best and the default row;
 - ``best_config.json``: the best configuration as a settings file for
   ``python -m sweeps.paper --config``;
-- ``heatmap_<prior>.png``: the score over (init_D, init_alpha), one panel per w_gen (the minimum
+- ``heatmap_<controller>.png``: the score over (init_D, init_alpha), one panel per w_gen (the minimum
   over the other axes; grey: diverged); a scatter for random searches;
 - ``sensitivity.png``: every stage's initial and trained error against every swept axis.
 """
@@ -24,6 +24,13 @@ from sweeps.settings import init_D_label, init_D_value
 from sweeps.sweep.space import row_config, settings_for
 
 GRID_MAX = 10  #: at most this many distinct values per axis for a heatmap (else a scatter).
+
+
+def controller_of(row: dict) -> str:
+    """A row's controller as ``--controllers`` names it (``full``, ``full-residual``)."""
+    from sweeps.cli import controller_name
+
+    return controller_name(row["prior"], row.get("mode", "taylor"))
 
 
 def _scalar_columns(rows: Sequence[dict]) -> list[str]:
@@ -183,14 +190,14 @@ def top_table(rows: Sequence[dict], stages: Sequence[str], units: str, k: int = 
     ranked = sorted((r for r in rows if r["score"] is not None), key=lambda r: r["score"])[:k]
     default = [r for r in rows if r.get("default") and r not in ranked]
     cols = [f"{s}_{lab}_avg" for s in stages for lab in ("initial", "trained")]
-    head = ["rank", "prior", "w_gen", "init_D", "init_alpha", "penalty", "kappa"] + cols + [
+    head = ["rank", "controller", "w_gen", "init_D", "init_alpha", "penalty", "kappa"] + cols + [
         "RFs", "score"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for n, r in [(str(i + 1), r) for i, r in enumerate(ranked)] + [("default", r)
                                                                    for r in default]:
         if r.get("default") and n != "default":
             n += " (default)"
-        vals = [n, r["prior"], f"{r['w_gen']:g}", init_D_label(r["init_D"]),
+        vals = [n, controller_of(r), f"{r['w_gen']:g}", init_D_label(r["init_D"]),
                 f"{r['init_alpha']:g}", f"{r['penalty']:g}", f"{r['kappa']:g}"]
         vals += [f"{r[c]:.4g}" for c in cols] + [str(r["rfs_total"]),
                                                  "-" if r["score"] is None else f"{r['score']:.4g}"]

@@ -23,7 +23,7 @@ class SweepResult(NamedTuple):
 
     rows: list[dict[str, Any]]  #: every requested configuration's row, in request order.
     n_computed: int  #: configurations computed now (the others came from the results file).
-    compile_s: dict[str, float]  #: prior -> compile time (s).
+    compile_s: dict[str, float]  #: controller -> compile time (s).
     run_s: float  #: wall time of the computation (s), compilation included.
     meta: dict[str, Any]
 
@@ -49,7 +49,8 @@ def _agree(missing: np.ndarray, error: InputError | None) -> np.ndarray:
 def _requested(exp: Experiment, cfgs: Sequence[dict[str, Any]], include_default: bool
                ) -> tuple[list[dict[str, Any]], str]:
     """The complete configurations to run, without duplicates, and the default's key."""
-    base = default_config(exp.settings, cfgs[0].get("prior", "full") if cfgs else "full")
+    first = cfgs[0] if cfgs else {}
+    base = default_config(exp.settings, first.get("prior", "full"), first.get("mode", "taylor"))
     todo = [complete(c, base) for c in cfgs]
     if include_default:
         todo.append(base)

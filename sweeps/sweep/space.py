@@ -2,9 +2,10 @@
 
 A configuration is a dict over `AXES`: the traced hyperparameters `TRACED` (vmapped, one
 compilation for all their values; ``init_D`` an `sweeps.settings.InitD`) and the static
-``prior``, a kind of `dynamics.make_prior` (one compilation per value). Axes a configuration
+`STATIC` (one compilation per value): its controller, ``prior`` (a kind of `dynamics.make_prior`)
+and ``mode`` (``taylor``, the paper's, or ``residual``; `sweeps.cli.split_controller`). Axes a configuration
 does not set come from the base `Settings` (`default_config`, `complete`); `pack` validates the
-values by `jlwpr.make_params` and stacks them into a `Hyper` before anything is traced.
+values by `jlwpr.make_params` and stacks their `jlwpr.LWPRParams` before anything is traced.
 """
 
 from __future__ import annotations
@@ -13,18 +14,20 @@ import dataclasses
 import itertools
 import json
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import numpy as np
 
 import jlwpr
 from dynamics.priors import PRIOR_KINDS
+from sweeps.cli import MODES
 from sweeps.experiment import Experiment
 from sweeps.settings import Settings, init_D_value, lwpr_params
 
 TRACED = ("w_gen", "init_D", "init_alpha", "penalty", "kappa")
-AXES = TRACED + ("prior",)
+STATIC = ("prior", "mode")
+AXES = TRACED + STATIC
 
 #: Log-uniform ranges of `random_search` [ours]; init_D is drawn per block.
 RANDOM_RANGES = dict(w_gen=(0.02, 0.5), init_D=(0.05, 200.0), init_alpha=(0.3, 300.0),
@@ -35,7 +38,8 @@ def normalise_config(cfg: dict[str, Any]) -> dict[str, Any]:
     """Canonical form: floats, ``init_D`` an `InitD`, known keys only, in the order of `AXES`.
 
     Raises:
-      ValueError: on an unknown axis, an init_D of another shape or an unknown prior kind.
+      ValueError: on an unknown axis, an init_D of another shape, an unknown prior kind or
+        mode.
     """
     unknown = set(cfg) - set(AXES)
     if unknown:
@@ -47,11 +51,17 @@ def normalise_config(cfg: dict[str, Any]) -> dict[str, Any]:
         if cfg["prior"] not in PRIOR_KINDS:
             raise ValueError(f"prior must be one of {PRIOR_KINDS}, got {cfg['prior']!r}")
         out["prior"] = str(cfg["prior"])
+    if "mode" in cfg:
+        if cfg["mode"] not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {cfg['mode']!r}")
+        out["mode"] = str(cfg["mode"])
     return {k: out[k] for k in AXES if k in out}
 
 
-def default_config(settings: Settings, prior: str = "full") -> dict[str, Any]:
-    """The configuration of the base settings (the row the best one is compared with)."""
+def default_config(settings: Settings, prior: str = "full", mode: str = "taylor"
+                   ) -> dict[str, Any]:
+    """The configuration of the base settings with a controller (the row the best one of that
+    controller is compared with)."""
     lw, ref = settings.lwpr, jlwpr.make_params(1)  # ref: the reference's defaults
     return normalise_config(
         dict(
@@ -61,6 +71,7 @@ def default_config(settings: Settings, prior: str = "full") -> dict[str, Any]:
             penalty=lw.get("penalty", ref.penalty),
             kappa=settings.kappa,
             prior=prior,
+            mode=mode,
         )
     )
 
@@ -93,9 +104,11 @@ def grid(**axes: Sequence[Any]) -> list[dict[str, Any]]:
 
 
 def random_search(n: int, seed: int = 0, axes: Sequence[str] = ("w_gen", "init_D", "init_alpha"),
-                  ranges: dict | None = None, priors: Sequence[str] = ("full",)
+                  ranges: dict | None = None,
+                  controllers: Sequence[tuple[str, str]] = (("full", "taylor"),)
                   ) -> list[dict[str, Any]]:
-    """``n`` configurations drawn log-uniformly from ``ranges`` (default `RANDOM_RANGES`)."""
+    """``n`` configurations drawn log-uniformly from ``ranges`` (default `RANDOM_RANGES`), each
+    with a controller (prior, mode) drawn from ``controllers``."""
     ranges = {**RANDOM_RANGES, **(ranges or {})}
     rng = np.random.default_rng(seed)
     out = []
@@ -105,7 +118,7 @@ def random_search(n: int, seed: int = 0, axes: Sequence[str] = ("w_gen", "init_D
             lo, hi = ranges[k]
             size = 3 if k == "init_D" else None
             c[k] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=size))
-        c["prior"] = priors[rng.integers(len(priors))]
+        c["prior"], c["mode"] = controllers[rng.integers(len(controllers))]
         out.append(normalise_config(c))
     return out
 
@@ -120,23 +133,12 @@ def settings_for(base: Settings, cfg: dict[str, Any]) -> Settings:
     return dataclasses.replace(base, lwpr=lw, kappa=float(kappa))
 
 
-class Hyper(NamedTuple):
-    """The traced hyperparameters of a batch of configurations (leading axis: configuration)."""
-
-    lwpr: jlwpr.LWPRParams
-    kappa: jax.Array
-
-
-def pack(exp: Experiment, cfgs: Sequence[dict[str, Any]]) -> Hyper:
-    """Validate and stack the configurations' hyperparameters (numpy leaves, axis 0).
+def pack(exp: Experiment, cfgs: Sequence[dict[str, Any]]) -> jlwpr.LWPRParams:
+    """Validate the configurations' traced hyperparameters and stack them on axis 0 (numpy
+    leaves): the learner's `jlwpr.LWPRParams` of each, ``kappa`` among them.
 
     Raises:
       ValueError: on an invalid value (by `Settings` and `jlwpr.make_params`).
     """
-    ps, ks = [], []
-    for c in cfgs:
-        s = settings_for(exp.settings, c)
-        ps.append(lwpr_params(s, exp.norm_in, exp.norm_out))
-        ks.append(s.kappa)
-    lw = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *ps)
-    return Hyper(lwpr=lw, kappa=np.asarray(ks, dtype=np.asarray(ps[0].w_gen).dtype))
+    ps = [lwpr_params(settings_for(exp.settings, c), exp.norm_in, exp.norm_out) for c in cfgs]
+    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *ps)

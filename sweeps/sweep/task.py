@@ -26,7 +26,6 @@ from sweeps.control import learner_input
 from sweeps.experiment import STAGES, Experiment
 from sweeps.protocol import DIVERGE_DEG, PROTOCOLS, run_cycles
 from sweeps.settings import init_lwpr
-from sweeps.sweep.space import Hyper
 
 TASKS = ("loop", "stream")
 UNITS = {"loop": "deg", "stream": "nMSE"}
@@ -41,7 +40,6 @@ class Task:
       stages: the stages run in order, a subset of ``("slow", "fast")``.
       n_cycles: cycles per stage, e.g. ``(("slow", 3), ("fast", 5))``.
       plant: ``"brax"`` or ``"native"``.
-      mode: ``"taylor"`` or ``"residual"``.
       steps: if set, a "cycle" is only the first ``steps`` control steps (for tests).
       diverge_at: error above which a configuration is flagged (deg for loop, nMSE for stream).
     """
@@ -50,7 +48,6 @@ class Task:
     stages: tuple[str, ...] = STAGES
     n_cycles: tuple[tuple[str, int], ...] = (("slow", 3), ("fast", 5))
     plant: str = "brax"
-    mode: str = "taylor"
     steps: int | None = None
     diverge_at: float | None = None
 
@@ -137,19 +134,21 @@ class Metrics(NamedTuple):
     refused: jax.Array  #: (joints,) RFs refused for lack of capacity.
 
 
-def make_run_one(exp: Experiment, task: Task, prior: str,
-                 stream: Stream | None = None) -> Callable[[Hyper], Metrics]:
-    """The pure function of one configuration's `Hyper` that the sweep vmaps."""
+def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
+                 mode: str = "taylor") -> Callable[[jlwpr.LWPRParams], Metrics]:
+    """The pure function of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
+    kappa among them) that the sweep vmaps, for the controller of a prior kind and a mode (the
+    configuration's static axes)."""
     refs = stage_refs(exp, task)
     n = exp.robot.n
     if task.kind == "loop":
         loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=prior,
-                                                      mode=task.mode, plant=task.plant))
+                                                      mode=mode, plant=task.plant))
 
-        def run_one(h: Hyper) -> Metrics:
-            lw = jlwpr.at_limits(init_lwpr(exp.settings, params=h.lwpr))
+        def run_one(h: jlwpr.LWPRParams) -> Metrics:
+            lw = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
             state = loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
-            params = LoopParams(gains=exp.gains, kappa=h.kappa)
+            params = LoopParams(gains=exp.gains)
             curves = {}
             for s in task.stages:
                 state, curves[s] = run_cycles(loop, exp.model, params, state, refs[s],
@@ -163,10 +162,9 @@ def make_run_one(exp: Experiment, task: Task, prior: str,
     var = {s: jnp.var(stream.y[s].reshape(-1, n), axis=0) for s in task.stages}
     prior_fn = make_prior(exp.model, prior)
 
-    def run_one(h: Hyper) -> Metrics:
-        learner = jlwpr.with_prior(None, prior_fn, mode=task.mode)
-        lw = h.lwpr._replace(kappa=jnp.asarray(h.kappa, h.lwpr.kappa.dtype))
-        state = jlwpr.at_limits(init_lwpr(exp.settings, params=lw))
+    def run_one(h: jlwpr.LWPRParams) -> Metrics:
+        learner = jlwpr.with_prior(None, prior_fn, mode=mode)
+        state = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
 
         def sample(st, xy):
             st, pred = learner.predict(st, xy[0])

@@ -28,7 +28,7 @@ def test_vmap_over_gains_and_lwpr_hyperparameters():
     omega = jnp.array([4.0, 6.0])
 
     def one(wg, om):
-        p = LoopParams(control.Gains(g.kp * (om / 5.0) ** 2, g.kd * om / 5.0), jnp.asarray(1.0))
+        p = LoopParams(control.Gains(g.kp * (om / 5.0) ** 2, g.kd * om / 5.0))
         s = s0._replace(lwpr=s0.lwpr._replace(params=s0.lwpr.params._replace(w_gen=wg)))
         _, log = loop.run(model, p, s, ref)
         return log.q[-1], log.n_rfs[-1]

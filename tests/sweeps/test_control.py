@@ -25,7 +25,7 @@ def _ct(robot, model, traj, plant, n=None):
     n = traj.q.shape[0] if n is None else n
     ref = Reference(traj.q[:n], traj.qd[:n], traj.qdd[:n])
     loop = make_closed_loop(robot, LoopConfig(controller="ct", plant=plant))
-    params = LoopParams(control.default_gains(model, traj.q[0]), jnp.asarray(1.0))
+    params = LoopParams(control.default_gains(model, traj.q[0]))
     _, log = loop.run(model, params, loop.init(traj.q[0], jnp.zeros(6)), ref)
     return rms_deg(log.q, ref.q), log
 

@@ -40,7 +40,7 @@ def test_float32_learner_tracks_like_float64():
         traj.q, traj.qd, traj.qdd)
     norm_in, norm_out = normalisation(traj, np.abs(np.asarray(tau)).max(0))
     loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native"))
-    params = LoopParams(control.default_gains(model, traj.q[0]), jnp.asarray(1.0))
+    params = LoopParams(control.default_gains(model, traj.q[0]))
     runs = {}
     for dt in ("float64", "float32"):
         lw = init_lwpr(Settings(capacity=64, dtype=dt), norm_in, norm_out)

@@ -97,7 +97,7 @@ def test_commands_refuse_bad_settings_before_any_work(tmp_path, capsys, no_work,
                                                       words):
     path, out = _write(tmp_path, obj), tmp_path / "out"
     if command == "paper":
-        rc = paper.main(["--smoke", "--config", path, "--out", str(out), "--no-progress"])
+        rc = paper.main(["--protocol", "smoke", "--config", path, "--out", str(out), "--no-progress"])
     else:
         rc = grid.main(["--task", "stream", "--protocol", "smoke", "--config", path,
                         "--out", str(out), "--cpu-devices", "1", "--no-progress"])
@@ -115,7 +115,8 @@ def test_paper_refuses_bad_output_or_controller_before_any_work(tmp_path, capsys
     out, ctrl = str(tmp_path / "file" / "res"), "full"
     if case == "controller":
         out, ctrl = str(tmp_path / "res"), "full,ful-residual"
-    rc = paper.main(["--smoke", "--out", out, "--controllers", ctrl, "--no-progress"])
+    rc = paper.main(["--protocol", "smoke", "--out", out, "--controllers", ctrl,
+                     "--no-progress"])
     err = capsys.readouterr().err
     words = {"under a file": f"cannot write the results folder {out}",
              "controller": "unknown controller 'ful-residual'"}[case]
@@ -125,7 +126,7 @@ def test_paper_refuses_bad_output_or_controller_before_any_work(tmp_path, capsys
 
 def test_paper_creates_the_output_folder_before_any_work(tmp_path, no_work):
     out = tmp_path / "a" / "b"
-    args = paper.parse_args(["--smoke", "--out", str(out), "--no-progress"])
+    args = paper.parse_args(["--protocol", "smoke", "--out", str(out), "--no-progress"])
     with pytest.raises(AssertionError, match="work started"):
         paper.run(args)
     assert out.is_dir() and list(out.iterdir()) == []  # created, the write check left nothing
@@ -203,14 +204,14 @@ def test_paper_run_flags_divergence_and_keeps_finished_controllers(tmp_path, mon
 
     monkeypatch.setattr(dynamics.runtime, "configure", lambda **k: None)
     monkeypatch.setattr(proto, "run_stage", interrupt_third)
-    argv = ["--smoke", "--plant", "native", "--controllers", "none", "--config", path,
+    argv = ["--protocol", "smoke", "--plant", "native", "--controllers", "none", "--config", path,
             "--out", str(out), "--no-figures", "--no-progress"]
     assert paper.main(argv) == 130
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is False and s["done"] == ["ct"] and "ct" in s["diverged"]
     assert "CT **DIVERGED**" in (out / "table1.md").read_text()
     monkeypatch.setattr(proto, "run_stage", run_stage)
-    assert paper.main(argv[:4] + ["", *argv[5:]]) == 1  # CT alone, to the end
+    assert paper.main(argv[:5] + ["", *argv[6:]]) == 1  # CT alone, to the end
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is True and s["diverged"] == {"ct": s["diverged"]["ct"]}
 
@@ -317,8 +318,8 @@ BAD_ARGS = [
     (["--kappa", ","], "expected at least one number"),
     (["--init-D", ","], "expected at least one init_D value"),
     (["--w-gen", "0.1,x"], "expected comma-separated numbers"),
-    (["--prior", ","], "expected comma-separated prior kinds"),
-    (["--prior", "full,fulll"], "expected comma-separated prior kinds"),
+    (["--controllers", ","], "expected comma-separated prior kinds"),
+    (["--controllers", "full,fulll"], "expected comma-separated prior kinds"),
     (["--random", "0"], "expected a whole number >= 1"),
     (["--chunk", "-2"], "expected a whole number >= 1"),
     (["--cpu-devices", "0"], "expected a whole number >= 1"),

@@ -130,7 +130,7 @@ def _ct(robot, model, traj, plant):
     reruns the compiled loop with another model."""
     ref = Reference(traj.q[:N_STEPS], traj.qd[:N_STEPS], traj.qdd[:N_STEPS])
     loop = make_closed_loop(robot, LoopConfig(controller="ct", plant=plant))
-    params = LoopParams(control.default_gains(model, traj.q[0]), jnp.asarray(1.0))
+    params = LoopParams(control.default_gains(model, traj.q[0]))
 
     def run(m):
         _, log = loop.run(m, params, loop.init(traj.q[0], jnp.zeros(6)), ref)
@@ -275,7 +275,7 @@ def test_smoke_protocol_shape_with_eq9(tmp_path):
     the claims that hold at this length hold."""
     out = tmp_path / "res"
     p = subprocess.run(
-        [sys.executable, "-m", "sweeps.paper", "--smoke", "--friction", "eq9",
+        [sys.executable, "-m", "sweeps.paper", "--protocol", "smoke", "--friction", "eq9",
          "--controllers", "full,gravity", "--no-figures", "--no-progress", "--out", str(out)],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT), capture_output=True, text=True,
         timeout=3000,

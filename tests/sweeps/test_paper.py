@@ -63,7 +63,7 @@ def _check_outputs(out):
 @pytest.mark.integration
 def test_reduced_protocol_shape(tmp_path):
     """Smoke protocol: learning lowers the error; the trained full-prior learner beats CT."""
-    out, stdout = _run_cli(["--smoke", "--controllers", "full,full-residual"], tmp_path)
+    out, stdout = _run_cli(["--protocol", "smoke", "--controllers", "full,full-residual"], tmp_path)
     s = _check_outputs(out)
     ct = np.mean(s["rms"]["table1"]["ct"]["slow"][0])
     for name in ("lwpr-full", "lwpr-full-residual"):
@@ -75,7 +75,7 @@ def test_reduced_protocol_shape(tmp_path):
 @pytest.mark.slow
 @pytest.mark.integration
 def test_quick_command_end_to_end(tmp_path):
-    out, stdout = _run_cli(["--quick"], tmp_path)
+    out, stdout = _run_cli([], tmp_path)  # the quick protocol is the default
     s = _check_outputs(out)
     assert s["protocol"] == "quick"
     assert "Table 1" in stdout and "real time" in stdout
@@ -88,7 +88,7 @@ def test_notebook_runs(tmp_path):
     from nbclient import NotebookClient
 
     nb = nbformat.read(os.path.join(ROOT, "notebooks", "paper.ipynb"), as_version=4)
-    os.environ["JLWPR_PAPER_ARGS"] = f"--smoke --controllers full --out {tmp_path / 'nb'}"
+    os.environ["JLWPR_PAPER_ARGS"] = f"--protocol smoke --controllers full --out {tmp_path / 'nb'}"
     try:
         NotebookClient(nb, timeout=3000, kernel_name="python3",
                        resources={"metadata": {"path": ROOT}}).execute()
