@@ -2,15 +2,16 @@
 
 Usage::
 
-    python benchmarks/bench_closed_loop.py [--plant brax|native] [--cycles 2] [--repeat 3]
-                                           [--out FILE.json]
+    python -m benchmarks.bench_closed_loop [--plant brax|native] [--cycles 2] [--repeat 3]
+                                            [--out FILE.json]
 
 One run at a time on the CPU; compile time is measured separately (``jit.lower().compile()``),
 then ``--cycles`` slow cycles (10.8 s each) are run from a fresh model in chunks of 864 control
 steps (the loop of ``python -m sweeps.paper``). The LWPR cost grows with the number of RFs, so
 the figure is for a model that starts empty and learns during the timed cycles. The run is
-repeated ``--repeat`` times from the same start and the fastest is reported (the machine's other
-tenants steal CPU time at random). XLA runs with one intra-op thread (``NPROC=1``, see
+repeated ``--repeat`` times from the same start after a first run (its compile time counted
+apart) and the fastest is reported (the machine's other tenants steal CPU time at random). XLA
+runs with one intra-op thread (``NPROC=1``, see
 `dynamics.runtime.configure`) unless ``NPROC`` is set.
 """
 
@@ -19,13 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dynamics.runtime import configure  # noqa: E402
+from dynamics.runtime import configure
 
 configure(threads=1)  # one intra-op thread unless NPROC is set (dynamics.runtime.configure)
 
@@ -34,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import dynamics  # noqa: E402
+from benchmarks.timing import compiled, machine, timed  # noqa: E402
 from sweeps import protocol as proto  # noqa: E402
 from sweeps.closed_loop import LoopParams, Reference, make_closed_loop  # noqa: E402
 from sweeps.control import default_gains  # noqa: E402
@@ -67,16 +65,12 @@ def main(argv=None) -> int:
         loop = make_closed_loop(robot, cfg)
         lw = init_lwpr(settings, norm_in, norm_out) if cfg.controller == "lwpr" else None
         s0 = loop.init(traj.q[0], jnp.zeros(6), lw)
-        t0 = time.time()
-        loop.run.lower(model, params, s0, Reference(*(x[:chunk] for x in ref))).compile()
-        t_compile = time.time() - t0
-        loop.run(model, params, s0, Reference(*(x[:chunk] for x in ref)))  # warm the cache
-        walls = []
-        for _ in range(max(1, a.repeat)):
-            t0 = time.time()
-            _, res = proto.run_stage(loop, model, params, s0, ref, a.cycles, chunk=chunk)
-            walls.append(time.time() - t0)
-        wall = min(walls)
+        first = Reference(*(x[:chunk] for x in ref))
+        _, t_compile = compiled(loop.run, model, params, s0, first)
+        run = timed(lambda s0=s0, loop=loop: proto.run_stage(loop, model, params, s0, ref, a.cycles,
+                                                             chunk=chunk),
+                    repeat=max(1, a.repeat))
+        wall, walls, res = run.steady_s, list(run.times), run.result[1]
         sim = a.cycles * 10.8
         out[cfg.name] = dict(compile_s=t_compile, wall_s=wall, sim_s=sim, realtime=sim / wall,
                              us_per_step=wall / (sim * 400) * 1e6, wall_s_runs=walls,
@@ -85,9 +79,7 @@ def main(argv=None) -> int:
               f"{out[cfg.name]['us_per_step']:7.0f} us/step   RFs {out[cfg.name]['final_rfs']}",
               flush=True)
     meta = dict(plant=a.plant, cycles=a.cycles, settings=settings.to_dict(),
-                intra_op_threads=os.environ.get("NPROC", "all cores"),
-                python=platform.python_version(), jax=jax.__version__, cpus=os.cpu_count(),
-                load_avg=os.getloadavg())
+                intra_op_threads=os.environ.get("NPROC", "all cores"), **machine())
     if a.out:
         with open(a.out, "w") as f:
             json.dump(dict(meta=meta, results=out), f, indent=1)

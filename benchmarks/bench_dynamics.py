@@ -1,23 +1,18 @@
 """Speed of the Puma 560 model: inverse and forward dynamics, the 6x18 Jacobian, the plants, oracles.
 
 Prints a table and writes JSON (default ``benchmarks/results_dynamics.json``). Compile time is
-reported separately from steady-state time. Usage::
+reported separately from steady-state time (the median of calls over at least 0.5 s). Usage::
 
-    python benchmarks/bench_dynamics.py [--quick] [--out PATH]
+    python -m benchmarks.bench_dynamics [--quick] [--out PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dynamics.runtime import configure  # noqa: E402
+from dynamics.runtime import configure
 
 configure()
 
@@ -26,30 +21,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import dynamics  # noqa: E402
+from benchmarks.timing import compiled, machine, timed  # noqa: E402
 from dynamics.plant import brax_plant, native_plant  # noqa: E402
-
-
-def _block(x):
-    return jax.block_until_ready(x)
-
-
-def steady(fn, *args, min_time=0.5, max_calls=10_000):
-    """Median wall time of one call (s), over repeated calls taking at least ``min_time``."""
-    _block(fn(*args))
-    times = []
-    start = time.perf_counter()
-    while time.perf_counter() - start < min_time and len(times) < max_calls:
-        t = time.perf_counter()
-        _block(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
-def compiled(fn, *args):
-    """(compiled function, compile seconds) of ``jax.jit(fn)`` for these arguments."""
-    t = time.perf_counter()
-    c = jax.jit(fn).lower(*args).compile()
-    return c, time.perf_counter() - t
 
 
 def states(n, seed=0):
@@ -79,14 +52,14 @@ def bench_model(batches, results):
         for b in batches:
             x = jnp.asarray(states(b))
             c, tc = compiled(jax.vmap(fn), x)
-            t = steady(c, x)
+            t = timed(c, x, repeat=1, min_time=0.5, stat="median").steady_s
             results.append(dict(what=name, batch=b, us_per_state=1e6 * t / b, compile_s=tc))
             print(f"{name:18s} batch {b:6d}: {1e6 * t / b:9.3f} us/state   (compile {tc:.2f} s)")
     # Per call from Python with one state (dispatch included).
     x1 = jnp.asarray(states(1)[0])
     for name, fn in fns.items():
         c, tc = compiled(fn, x1)
-        t = steady(c, x1)
+        t = timed(c, x1, repeat=1, min_time=0.5, stat="median").steady_s
         results.append(
             dict(what=f"{name} single call", batch=1, us_per_state=1e6 * t, compile_s=tc)
         )
@@ -100,7 +73,7 @@ def bench_model(batches, results):
             return jax.lax.scan(lambda acc, x: (acc + jnp.sum(fn(x)), None), 0.0, xs)[0]
 
         c, tc = compiled(scan, xs)
-        t = steady(c, xs, min_time=1.0)
+        t = timed(c, xs, repeat=1, min_time=1.0, stat="median").steady_s
         results.append(
             dict(what=f"{name} in scan", batch=1, us_per_state=1e6 * t / steps, compile_s=tc)
         )
@@ -119,7 +92,7 @@ def bench_plants(results, steps):
             return jax.lax.scan(lambda s, u: (plant.step(s, u), None), s, taus)[0]
 
         c, tc = compiled(roll, s0, taus)
-        t = steady(c, s0, taus, min_time=1.0)
+        t = timed(c, s0, taus, repeat=1, min_time=1.0, stat="median").steady_s
         results.append(
             dict(
                 what=f"{name} plant step in scan",
@@ -134,7 +107,7 @@ def bench_plants(results, steps):
         for b in (32,):
             s0b = jax.vmap(plant.init)(jnp.tile(q0, (b, 1)), jnp.zeros((b, 6)))
             c, tc = compiled(jax.vmap(roll, in_axes=(0, None)), s0b, taus)
-            t = steady(c, s0b, taus, min_time=1.0)
+            t = timed(c, s0b, taus, repeat=1, min_time=1.0, stat="median").steady_s
             per = 1e6 * t / steps / b
             results.append(
                 dict(
@@ -153,7 +126,7 @@ def bench_oracles(results, n):
     import pinocchio as pin
     import roboticstoolbox as rtb
 
-    from tests.oracles import pinocchio_model
+    from tests.dynamics.oracles import pinocchio_model
 
     robot = dynamics.puma560()
     model = pinocchio_model(robot)
@@ -197,13 +170,7 @@ def main(argv=None):
     bench_model(batches, results)
     bench_plants(results, 1000 if args.quick else 5000)
     bench_oracles(results, 1000 if args.quick else 10_000)
-    meta = dict(
-        machine=platform.machine(),
-        processor=platform.processor(),
-        jax=jax.__version__,
-        devices=[str(d) for d in jax.devices()],
-        cpu_count=__import__("os").cpu_count(),
-    )
+    meta = machine()
     with open(args.out, "w") as f:
         json.dump(dict(meta=meta, results=results), f, indent=1)
     print(f"wrote {args.out}")

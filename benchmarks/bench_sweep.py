@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_sweep.py [--sizes 1,8,32,64] [--task loop|stream] [--plant native]
+    python -m benchmarks.bench_sweep [--sizes 1,8,32,64] [--task loop|stream] [--plant native]
                                      [--cycles 1] [--cpu-devices 2] [--out benchmarks/results_sweep.json]
 
 Each size C runs C configurations (w_gen and init_alpha varied; the LWPR full-prior controller
@@ -17,13 +17,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dynamics.runtime import configure, host_devices  # noqa: E402
+from dynamics.runtime import configure, host_devices
 
 
 def main(argv=None) -> int:
@@ -39,9 +35,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     host_devices(args.cpu_devices)  # before JAX starts
     configure()
-    import jax
     import numpy as np
 
+    from benchmarks.timing import machine, timed
     from sweeps import sweep as sw
     from sweeps.experiment import experiment
     from sweeps.settings import Settings
@@ -60,10 +56,8 @@ def main(argv=None) -> int:
                 zip(np.linspace(0.05, 0.3, size), np.geomspace(1.0, 100.0, size), strict=True)]
         h = sw.pack(exp, cfgs)
         b = sw.compile_batched(sw.make_run_one(exp, task, "full", stream), h, mesh)
-        jax.block_until_ready(b.call(h))
-        t0 = time.perf_counter()
-        out = b.call(h)
-        wall = time.perf_counter() - t0
+        run = timed(b.call, h, repeat=1)
+        out, wall = run.result, run.steady_s
         ok = int(np.isfinite(np.asarray(out.curves["fast"])).all(axis=(1, 2)).sum())
         r = dict(configs=size, compile_s=b.compile_s, run_s=wall, sim_s=sim_s,
                  throughput=size * sim_s / wall,
@@ -76,9 +70,8 @@ def main(argv=None) -> int:
         r["vmap_efficiency"] = r["configs"] * t1 / r["run_s"]
         print(f"C={r['configs']:3d}: vmap efficiency {r['vmap_efficiency']:.2f} "
               f"(C x time(1) / time(C))")
-    info = dict(task=args.task, plant=args.plant, cycles=args.cycles, backend=jax.default_backend(),
-                devices=[str(d) for d in jax.devices()], cpus=os.cpu_count(),
-                python=platform.python_version(), jax=jax.__version__, results=results)
+    info = dict(task=args.task, plant=args.plant, cycles=args.cycles, **machine(),
+                results=results)
     with open(args.out, "w") as f:
         json.dump(info, f, indent=1)
     print(f"wrote {args.out}")
