@@ -11,9 +11,8 @@ active set and vmappable hyperparameters. ``jlwpr.lwpr(n_in, n_out, **options)``
 from jlwpr._src.grow import at_limits, resize, run_growing
 from jlwpr._src.io import FORMAT_VERSION, load, save
 from jlwpr._src.learner import Learner, lwpr
-from jlwpr._src.metric import (
+from jlwpr._src.metric_rules import (
     LWPRRateState,
-    dist_derivatives,
     reference_metric_optimizer,
     scale_by_lwpr_rate,
     scale_by_transient,
@@ -22,7 +21,8 @@ from jlwpr._src.parallel import fit_parallel, groups_for, merge_outputs, split_o
 from jlwpr._src.params import METRIC_OPTIMIZERS, LWPRConfig, LWPRParams, make_config, make_params
 from jlwpr._src.predict import Prediction, predict, predict_jacobian
 from jlwpr._src.prior import create_from_prior, with_prior
-from jlwpr._src.state import LWPRState, RFState, init, num_rfs
+from jlwpr._src.rf import RFState
+from jlwpr._src.state import LWPRState, init, num_rfs
 from jlwpr._src.update import add_rf, fit, update
 
 __all__ = [
@@ -38,7 +38,6 @@ __all__ = [
     "add_rf",
     "at_limits",
     "create_from_prior",
-    "dist_derivatives",
     "fit",
     "fit_parallel",
     "groups_for",

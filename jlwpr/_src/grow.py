@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .state import LWPRState, empty_search, fields, layout
+from .state import LWPRState, empty_search
+from .store import fields, layout
 
 FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
 DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.

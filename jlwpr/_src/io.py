@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .params import make_config
-from .state import LWPRState, empty_search, empty_store, init
+from .state import LWPRState, empty_search, init
+from .store import empty_store
 
 FORMAT_VERSION = 4
 _NEW_PARAMS = ("kappa", "metric_rate")  #: the hyperparameters files before format 4 lack

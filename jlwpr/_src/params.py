@@ -408,82 +408,62 @@ def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
     make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, **p)
 
 
-def make_config(
-    n_in: int,
-    n_out: int = 1,
-    *,
-    capacity: int = 256,
-    max_reg: int | None = None,
-    diag_only: bool = True,
-    meta: bool = False,
-    update_D: bool = True,
-    kernel: str = "gaussian",
-    active_size: int = 64,
-    prune: str = "narrower",
-    metric_optimizer: str = "reference",
-    linear_cache: bool = False,
-    capacity_limit: int | None = None,
-    reg_limit: int | None = None,
-    active_limit: int | None = None,
-    search_size: int = 0,
-) -> LWPRConfig:
-    """Validate the static switches, shapes and limits and return an :class:`LWPRConfig`.
+def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
+    """Validate the static switches, shapes and limits (the fields of :class:`LWPRConfig`,
+    its defaults where not given) and return the config.
 
     Raises:
-      ValueError: on a non-positive size, ``capacity < 2``, ``max_reg`` outside [1, n_in], a
-        size above its limit, an unknown kernel or pruning rule.
+      ValueError: on an unknown field, a non-positive size, ``capacity < 2``, ``max_reg``
+        outside [1, n_in], a size above its limit, an unknown kernel, pruning rule or metric
+        optimizer.
     """
+    names = {f.name for f in dataclasses.fields(LWPRConfig)} - {"n_in", "n_out"}
+    unknown = set(fields) - names
+    if unknown:
+        raise ValueError(f"unknown LWPR option(s): {sorted(unknown)}")
 
     def _int(name: str, v: Any, lo: int) -> int:
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
         return int(v)
 
-    n_in = _int("n_in", n_in, 1)
-    n_out = _int("n_out", n_out, 1)
-    capacity = _int("capacity", capacity, 2)
-    max_reg = n_in if max_reg is None else _int("max_reg", max_reg, 1)
-    if max_reg > n_in:
-        raise ValueError(f"max_reg must be <= n_in = {n_in}, got {max_reg}")
-    active_size = _int("active_size", active_size, 2)
-    k = str(kernel).lower()
-    if k not in KERNELS:
-        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    if prune not in PRUNE_RULES:
-        raise ValueError(f"prune must be one of {PRUNE_RULES}, got {prune!r}")
-    if metric_optimizer not in METRIC_OPTIMIZERS:
+    c = LWPRConfig(n_in=_int("n_in", n_in, 1), n_out=_int("n_out", n_out, 1), **fields)
+    n_in = c.n_in
+    kernel = str(c.kernel).lower()
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {c.kernel!r}")
+    if c.prune not in PRUNE_RULES:
+        raise ValueError(f"prune must be one of {PRUNE_RULES}, got {c.prune!r}")
+    if c.metric_optimizer not in METRIC_OPTIMIZERS:
         raise ValueError(
-            f"metric_optimizer must be one of {METRIC_OPTIMIZERS}, got {metric_optimizer!r}"
+            f"metric_optimizer must be one of {METRIC_OPTIMIZERS}, got {c.metric_optimizer!r}"
         )
-    reg_limit = n_in if reg_limit is None else _int("max_reg", reg_limit, 1)
-    if reg_limit > n_in:
-        raise ValueError(f"max_reg must be <= n_in = {n_in}, got {reg_limit}")
-    if capacity_limit is not None:
-        capacity_limit = _int("capacity_limit", capacity_limit, 2)
-    if active_limit is not None:
-        active_limit = _int("active_limit", active_limit, 2)
-    for name, size, lim in (("capacity", capacity, capacity_limit), ("max_reg", max_reg, reg_limit),
-                            ("active_size", active_size, active_limit)):
+    max_reg = n_in if fields.get("max_reg") is None else _int("max_reg", c.max_reg, 1)
+    reg_limit = n_in if fields.get("reg_limit") is None else _int("max_reg", c.reg_limit, 1)
+    for v in (max_reg, reg_limit):
+        if v > n_in:
+            raise ValueError(f"max_reg must be <= n_in = {n_in}, got {v}")
+    c = dataclasses.replace(
+        c,
+        kernel=kernel,
+        capacity=_int("capacity", c.capacity, 2),
+        max_reg=max_reg,
+        reg_limit=reg_limit,
+        active_size=_int("active_size", c.active_size, 2),
+        capacity_limit=None if c.capacity_limit is None
+        else _int("capacity_limit", c.capacity_limit, 2),
+        active_limit=None if c.active_limit is None else _int("active_limit", c.active_limit, 2),
+        search_size=_int("search_size", c.search_size, 0),
+        diag_only=bool(c.diag_only),
+        meta=bool(c.meta),
+        update_D=bool(c.update_D),
+        linear_cache=bool(c.linear_cache),
+    )
+    for name, size, lim in (("capacity", c.capacity, c.capacity_limit),
+                            ("max_reg", c.max_reg, c.reg_limit),
+                            ("active_size", c.active_size, c.active_limit)):
         if lim is not None and size > lim:
             raise ValueError(f"{name} = {size} exceeds its limit {lim}")
-    search_size = _int("search_size", search_size, 0)
-    if 0 < search_size < min(active_size, capacity):
-        raise ValueError(f"search_size = {search_size} must be 0 or at least the active set")
-    return LWPRConfig(
-        n_in=n_in,
-        n_out=n_out,
-        capacity=capacity,
-        max_reg=max_reg,
-        diag_only=bool(diag_only),
-        meta=bool(meta),
-        update_D=bool(update_D),
-        kernel=k,
-        active_size=active_size,
-        prune=prune,
-        metric_optimizer=metric_optimizer,
-        linear_cache=bool(linear_cache),
-        capacity_limit=capacity_limit,
-        reg_limit=reg_limit,
-        active_limit=active_limit,
-        search_size=search_size,
-    )
+    if 0 < c.search_size < min(c.active_size, c.capacity):
+        raise ValueError(f"search_size = {c.search_size} must be 0 or at least the active set")
+    return c

@@ -8,10 +8,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import active as active_lib
 from . import grow, kernels
 from .params import LWPRConfig, check_input_array
-from .regression import project, used_directions
-from .state import LWPRState, RFState, RFStore, fields, layout, store_distances, take_rows
+from .rf import RFState, project, used_directions
+from .state import LWPRState
+from .store import RFStore, fields, layout, store_distances, take_rows
 
 
 def rf_predict(
@@ -202,7 +204,7 @@ def predict_store(
     n_above = jnp.sum(score > -q_thr, axis=1, dtype=jnp.int32)
 
     def active_set(_: Any) -> tuple[jax.Array, jax.Array]:
-        idx, _ = kernels.select_active(score, A, -q_thr)
+        idx, _ = active_lib.select_active(score, A, -q_thr)
         g = (idx + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
         sub = lay.unpack(take_rows(store, g))
         qs = jnp.take_along_axis(q, idx, 1).reshape(-1)

@@ -18,12 +18,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import add_prune, grow, kernels
+from . import active as active_lib
+from . import create_prune, grow, kernels
 from . import search as search_lib
 from .learner import Learner
 from .params import as_input, as_sample, as_stream
 from .predict import Prediction, predict_one, predict_store, slot_sums, weighted_mean
-from .state import LWPRState, store_distances
+from .rf import make_rf
+from .state import LWPRState
+from .store import store_distances
 from .update import update_impl
 
 Prior = Callable[[jax.Array], jax.Array]
@@ -93,17 +96,17 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     b = value / p.norm_out
     g = jac * p.norm_in[None, :] / p.norm_out[:, None]
     rfs = jax.vmap(
-        lambda bb, gg: add_prune.make_rf(
+        lambda bb, gg: make_rf(
             cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg
         )
     )(b, g)
     active = state.rfs.active
-    store, written, refused = add_prune.write_new(cfg, state.store, active, rfs, do)
-    slot, _ = kernels.first_free(active)
+    store, written, refused = create_prune.write_new(cfg, state.store, active, rfs, do)
+    slot, _ = active_lib.first_free(active)
     new = written[:, None] & (jnp.arange(cfg.capacity, dtype=jnp.int32)[None, :] == slot[:, None])
     state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
                            search=search_lib.invalidate(state.search))
-    state = add_prune.count_rejected(state, do, written, refused)
+    state = create_prune.count_rejected(state, do, written, refused)
     return state, new, b
 
 

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 
 from . import kernels
 from .params import LWPRConfig, LWPRParams
-from .state import Search, fields, store_distances
+from .state import Search
+from .store import fields, store_distances
 
 
 def threshold_distance(cfg: LWPRConfig, params: LWPRParams) -> jax.Array:
@@ -77,7 +78,7 @@ def candidates(cfg: LWPRConfig, params: LWPRParams, store, search: Search, x: ja
 
     new = jax.lax.cond(stale, lambda _: refresh(cfg, params, store, x), lambda _: search, None)
     # in slot order, as the pass over all slots sees them: where more RFs are near than the
-    # active set holds, both keep the same ones (the lowest slots, `kernels.select_active`)
+    # active set holds, both keep the same ones (the lowest slots, `active.select_active`)
     key = jnp.sort(jnp.where(new.idx >= 0, new.idx, K), axis=1)
     new = new._replace(idx=jnp.where(key < K, key, -1),
                        n_refresh=search.n_refresh + stale.astype(jnp.int32),

@@ -8,20 +8,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import add_prune, grow, kernels
+from . import active as active_lib
+from . import create_prune, grow, kernels, metric, pls
 from . import search as search_lib
 from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream
-from .regression import update_rf
-from .state import (
-    LWPRState,
-    RFStore,
-    Search,
-    fields,
-    layout,
-    put_rows,
-    store_distances,
-    take_rows,
-)
+from .rf import RFState, linear_model, make_rf, tree_where
+from .state import LWPRState, Search
+from .store import RFStore, layout, put_rows, take_rows
 
 
 class Flags(NamedTuple):
@@ -31,6 +24,33 @@ class Flags(NamedTuple):
     pruned: jax.Array  #: an RF was pruned.
     saturated: jax.Array  #: more RFs had w > 0.001 than the active set holds.
     capped: jax.Array  #: an updated RF needed a PLS direction beyond ``max_reg``.
+
+
+def update_rf(
+    cfg: LWPRConfig,
+    params: LWPRParams,
+    rf: RFState,
+    x: jax.Array,
+    y: jax.Array,
+    w: jax.Array,
+    dwdq: jax.Array,
+    ddwdqdq: jax.Array,
+) -> tuple[RFState, jax.Array, jax.Array]:
+    """One RF's update with (x̂, ŷ) at activation w, in the reference's order
+    (docs/algorithm.md §3.2 a–e).
+
+    Returns:
+      (rf', yp, capped): the updated RF, its a-posteriori prediction, and whether it needed a
+      PLS direction beyond ``cfg.max_reg`` (`pls.check_add_projection`).
+    """
+    rf, res = pls.pls_step(cfg, rf, x, y, w)  # (a) means, (b) PLS
+    if cfg.update_D:  # (c) the distance metric
+        rf = metric.update_metric(cfg, params, rf, x, w, dwdq, ddwdqdq, res.e_cv, res.e, res.s)
+    rf, capped = pls.check_add_projection(cfg, params, rf)  # (d) a new direction
+    rf = pls.advance_counters(cfg, params, rf)  # (e) n_data, λ
+    if cfg.linear_cache:
+        rf = rf._replace(lin=linear_model(cfg, rf))
+    return rf, res.yp, capped
 
 
 def update_store(
@@ -44,13 +64,11 @@ def update_store(
     add: bool = True,
     search: Search | None = None,
 ) -> tuple[RFStore, jax.Array, Flags, Search | None]:
-    """All outputs' step ``lwpr_aux_update_one`` on the packed RF store (spec §3.1–§3.4).
+    """All outputs' step ``lwpr_aux_update_one`` on the packed store (docs/algorithm.md §3).
 
-    Per output: activations of all K_max slots (O(K·N) with a diagonal metric), then a static
-    active set: the ``cfg.top_k`` most active slots of every output are gathered (one gather of
-    n_out·top_k packed rows), those with w > 0.001 are updated (vmapped), and scattered back;
-    then at most one RF per output is added (if w_max ≤ w_gen) or one pruned (if
-    w_sec > w_prune). Nothing changes where ``ok`` is False.
+    select the active set -> gather its rows -> ``vmap(update_rf)`` over the RFs with
+    w > 0.001 -> the a-posteriori prediction -> add or prune one RF per output -> scatter.
+    Nothing changes where ``ok`` is False.
 
     Args:
       cfg, params: configuration and hyperparameters.
@@ -70,99 +88,42 @@ def update_store(
       was given).
     """
     lay = layout(cfg)
-    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
-    view = lay.unpack(jax.tree_util.tree_map(lambda a: a.reshape(O, K, a.shape[-1]), store))
-    base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
-    thr = -kernels.q_threshold(0.001, cfg.kernel)
-
-    def select(q: jax.Array, slots: jax.Array | None = None):
-        # on the distances (w is decreasing in q): the exponentials only for the active set
-        score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
-        pos, n_above = kernels.select_active(score, A, thr)
-        qs = jnp.take_along_axis(q, pos, 1)
-        return (pos if slots is None else jnp.take_along_axis(slots, pos, 1)), qs, n_above
-
-    fillers = search is not None and q is None  # the active set may hold empty entries
-    if fillers:
-        new_search, cand = search_lib.candidates(cfg, params, store, search, x)
-        idx, qs, n_above = jax.lax.cond(
-            new_search.valid,
-            lambda _: select(cand.q, cand.idx),
-            lambda _: select(store_distances(cfg, store, x)),
-            None,
-        )
-        search = add_prune.tree_where(ok, new_search, search)
-        # a filler slot (-1: fewer live candidates than A) is read from slot 0 and not written
-        g = (jnp.maximum(idx, 0) + base).reshape(-1)
-        g_write = jnp.where(idx.reshape(-1) >= 0, g, O * K + jnp.arange(O * A, dtype=jnp.int32))
-    else:
-        if q is None:
-            q = store_distances(cfg, store, x)
-        idx, qs, n_above = select(q)
-        g = g_write = (idx + base).reshape(-1)
-    sub = lay.unpack(take_rows(store, g))
-    qf = qs.reshape(-1)
+    O, A = cfg.n_out, cfg.top_k
+    act, search = active_lib.find_active(cfg, params, store, x, ok, q, search)
+    sub = lay.unpack(take_rows(store, act.read))
+    qf = act.q.reshape(-1)
     live = jnp.isfinite(qf)
-    wf, dwf, ddwf = kernels.kernel(jnp.where(live, qf, 0.0), cfg.kernel)
-    wf, dwf, ddwf = (jnp.where(live, a, 0.0) for a in (wf, dwf, ddwf))
-    wk = wf.reshape(O, A)
-    yf = jnp.repeat(y, A)
+    w, dwdq, ddwdqdq = (jnp.where(live, k, 0.0)
+                        for k in kernels.kernel(jnp.where(live, qf, 0.0), cfg.kernel))
     new, yp_rf, capped = jax.vmap(
         lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c)
-    )(sub, yf, wf, dwf, ddwf)
-    upd = ok & (wf > 0.001)
-    capped = jnp.any((upd & capped).reshape(O, A), axis=1)
-    new = add_prune.tree_where(upd, new, sub)
-    rows = lay.pack(new, store.f.dtype)
-    contrib = (upd & new.trustworthy).reshape(O, A)
-    wc = jnp.where(contrib, wk, 0.0)
-    sw = jnp.sum(wc, 1)
-    ypc = jnp.where(contrib, yp_rf.reshape(O, A), 0.0)
-    yp = jnp.where(sw > 0, jnp.sum(wc * ypc, 1) / jnp.where(sw > 0, sw, 1.0), 0.0)
-    saturated = ok & (n_above > A)
-
-    # add (spec §3.3), else prune. The template and the pruning candidates are the post-update
-    # rows 0 and 1 of each output's active set; all reads happen before the writes below so that
-    # XLA updates the store in place.
-    w_max, w_sec = wk[:, 0], wk[:, 1]
-    g2 = g.reshape(O, A)
-    g_max, g_sec = g2[:, 0], g2[:, 1]
-    first2 = jax.tree_util.tree_map(lambda a: a.reshape((O, A) + a.shape[1:])[:, :2], new)
-    tmpl = jax.tree_util.tree_map(lambda a: a[:, 0], first2)
-    D_sec = first2.D[:, 1]
-    do_add = ok & (w_max <= params.w_gen)
+    )(sub, jnp.repeat(y, A), w, dwdq, ddwdqdq)
+    upd = ok & (w > 0.001)
+    new = tree_where(upd, new, sub)
+    yp = _posterior(upd & new.trustworthy, w, yp_rf, O, A)
+    edits = create_prune.add_or_prune(cfg, params, store, new, lay.pack(new, store.f.dtype),
+                                      act.read, w.reshape(O, A), x, y, ok, add)
+    # the active set, then the new RFs (a new RF's slot is free, so when it lies in the active
+    # set its row there is unchanged and the later write wins)
+    store = put_rows(store, act.write, edits.rows, drop=search is not None and q is None)
     if add:
-        new_rf = jax.vmap(
-            lambda t_, yy, wm: add_prune.template_or_init(cfg, params, t_, x, yy, wm)
-        )(tmpl, y, w_max)
-        slot, has_free = kernels.first_free(view.active)
-        slot = slot + base[:, 0]
-        written = do_add & has_free
-        refused = do_add & ~has_free
-        new_rows = lay.pack(new_rf, store.f.dtype)
-        slot = jnp.where(written, slot, O * K)  # out of bounds: the write is dropped
-    else:
-        refused = jnp.zeros_like(do_add)
-    do_prune = ok & ~do_add & (w_sec > params.w_prune)
-    victim = add_prune.prune_index(cfg, tmpl.D, D_sec, g_max, g_sec)
-    # victim is in the active set; its updated int row is in ``rows.i``
-    ni2 = rows.i.reshape(O, A, -1)
-    off = fields(cfg).active.offset
-    is_max = victim == g_max
-    vrow = jnp.where(is_max[:, None], ni2[:, 0], ni2[:, 1])
-    vrow = vrow.at[:, off].set(jnp.where(do_prune, 0, vrow[:, off]))
-    ni2 = ni2.at[:, 0].set(jnp.where((do_prune & is_max)[:, None], vrow, ni2[:, 0]))
-    ni2 = ni2.at[:, 1].set(jnp.where((do_prune & ~is_max)[:, None], vrow, ni2[:, 1]))
-    rows = rows._replace(i=ni2.reshape(O * A, -1))
-
-    # writes: the active set, then the new RFs (a new RF's slot is free, so when it lies in the
-    # active set its row there is unchanged and the later write wins)
-    store = put_rows(store, g_write, rows, drop=fillers)
-    if add:
-        store = put_rows(store, slot, new_rows, drop=True)
+        store = put_rows(store, edits.slot, edits.new_rows, drop=True)
         if search is not None:
-            search = search_lib.add_slots(search, slot - base[:, 0], written)
-    return store, yp, Flags(refused, do_prune, saturated, capped), search
+            base = jnp.arange(O, dtype=jnp.int32) * cfg.capacity
+            search = search_lib.add_slots(search, edits.slot - base, edits.written)
+    flags = Flags(refused=edits.refused, pruned=edits.pruned, saturated=ok & (act.n_above > A),
+                  capped=jnp.any((upd & capped).reshape(O, A), axis=1))
+    return store, yp, flags, search
+
+
+def _posterior(contrib: jax.Array, w: jax.Array, yp_rf: jax.Array, O: int, A: int) -> jax.Array:
+    """ŷ_p = Σ w ŷ_k / Σ w over the updated, trustworthy RFs of each output (docs/algorithm.md
+    §3.4); 0 where there are none."""
+    c = contrib.reshape(O, A)
+    wc = jnp.where(c, w.reshape(O, A), 0.0)
+    sw = jnp.sum(wc, 1)
+    ypc = jnp.where(c, yp_rf.reshape(O, A), 0.0)
+    return jnp.where(sw > 0, jnp.sum(wc * ypc, 1) / jnp.where(sw > 0, sw, 1.0), 0.0)
 
 
 def update_impl(
@@ -304,13 +265,13 @@ def add_rf(
         if slope.shape != (cfg.n_in,):
             raise ValueError(f"slope must have shape ({cfg.n_in},), got {slope.shape}")
         g = slope * p.norm_in / p.norm_out[output]
-    rf = add_prune.make_rf(
+    rf = make_rf(
         cfg, p, xn, p.init_M, p.init_D, p.init_alpha, b, min(2, cfg.n_in), slope=g
     )
     O = cfg.n_out
     rfs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (O,) + jnp.shape(a)), rf)
     do = jnp.arange(O) == output
-    store, written, refused = add_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
+    store, written, refused = create_prune.write_new(cfg, state.store, state.rfs.active, rfs, do)
     state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
                            search=search_lib.invalidate(state.search))
-    return add_prune.count_rejected(state, do, written, refused)
+    return create_prune.count_rejected(state, do, written, refused)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jlwpr
-from jlwpr._src import kernels, regression
+from jlwpr._src import kernels, metric
 from tests.jlwpr.datasets import cross_data
 
 F64 = jnp.float64
@@ -98,7 +98,7 @@ def test_dist_derivatives_match_autodiff(diag, kind):
     D = M * M if diag else M.T @ M
     q = kernels.distance(D, dx, diag)
     _, dwdq, ddwdqdq = kernels.kernel(q, kind)
-    dwdM, dJ2dM, ddwdMdM, ddJ2dMdM = jlwpr.dist_derivatives(M, D, dx, dwdq, ddwdqdq, gp, diag)
+    dwdM, dJ2dM, ddwdMdM, ddJ2dMdM = metric.dist_derivatives(M, D, dx, dwdq, ddwdqdq, gp, diag)
     mask = jnp.ones_like(M) if diag else jnp.triu(jnp.ones_like(M))
     g_w = jax.grad(_w_of_M)(M, dx, kind, diag) * mask
     g_J2 = jax.grad(_J2_of_M)(M, gp, diag) * mask
@@ -131,8 +131,8 @@ def test_metric_gradient_matches_grad_of_cost_on_frozen_rf(diag):
     w, dwdq, ddwdqdq = kernels.kernel(kernels.distance(D, dx, diag), cfg.kernel)
     e_cv, e = 0.2, 0.15
     s_post = jnp.asarray([0.05, -0.02])
-    g = regression.metric_gradient(cfg, p, rf, x, w, dwdq, ddwdqdq, e_cv, e, s_post)
-    assert bool(g["ok1"])
+    g = metric.metric_gradient(cfg, p, rf, x, w, dwdq, ddwdqdq, e_cv, e, s_post)
+    assert bool(g.ok[0])
     W = rf.sum_w[0]
     iE = int(rf.n_reg) - 1 if float(rf.n_data[int(rf.n_reg) - 1]) > 4 else int(rf.n_reg) - 2
     E = rf.sum_e_cv2[iE]
@@ -144,7 +144,7 @@ def test_metric_gradient_matches_grad_of_cost_on_frozen_rf(diag):
         return (E_prev + ww * e_cv**2) / (W_prev + ww) + (w / W) * _J2_of_M(M, gp, diag)
 
     mask = jnp.ones_like(rf.M) if diag else jnp.triu(jnp.ones_like(rf.M))
-    np.testing.assert_allclose(g["grad"], jax.grad(J)(rf.M) * mask, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(g.grad, jax.grad(J)(rf.M) * mask, rtol=1e-9, atol=1e-14)
 
 
 def _numpy_predict_and_jacobian(s, x, cutoff):

@@ -13,7 +13,7 @@ import jlwpr
 from jlwpr._src import kernels
 from jlwpr._src import predict as P
 from jlwpr._src import prior as PR
-from jlwpr._src.state import layout
+from jlwpr._src.store import layout
 from jlwpr._src.update import update_impl
 
 

@@ -15,7 +15,7 @@ import pytest
 
 import dynamics
 import jlwpr
-from jlwpr._src import metric as metric_lib
+from jlwpr._src import metric_rules
 from tests.subprocess_run import run_python
 
 COUNTERS = ("n_data", "n_skipped", "n_refused", "n_pruned", "n_saturated", "n_rejected")
@@ -135,7 +135,7 @@ def test_nan_prior_rejects_only_its_output_and_poisons_nothing(trained):
 def test_idbd_rule_keeps_h_finite_under_negative_curvature(dtype):
     """Negative curvature makes h grow by (1 + α|C|) per step: 51^400 overflows either dtype.
     An element with g = 0 then met 0 · inf = NaN in b, α and M."""
-    tx = metric_lib.scale_by_lwpr_rate(50.0, meta=True, meta_rate=250.0)
+    tx = metric_rules.scale_by_lwpr_rate(50.0, meta=True, meta_rate=250.0)
     M = jnp.array([1.0, 1.0], dtype)
     st = tx.init(M)._replace(h=jnp.ones(2, dtype))
     g = jnp.array([0.0, 1e-3], dtype)
@@ -148,12 +148,12 @@ def test_idbd_rule_keeps_h_finite_under_negative_curvature(dtype):
     st, upd = jax.lax.scan(step, st, None, length=400)
     for leaf in (*st, upd):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    assert np.all(np.abs(np.asarray(st.h)) <= metric_lib.h_bound(dtype))
+    assert np.all(np.abs(np.asarray(st.h)) <= metric_rules.h_bound(dtype))
     assert float(jnp.max(jnp.abs(st.h))) > 1e10  # it did grow, up to the bound
 
 
 def test_idbd_rule_never_writes_a_non_finite_metric():
-    tx = metric_lib.scale_by_lwpr_rate(50.0, meta=True)
+    tx = metric_rules.scale_by_lwpr_rate(50.0, meta=True)
     M = jnp.ones(3)
     st = tx.init(M)
     g = jnp.array([jnp.nan, jnp.inf, 1e-3])
@@ -176,7 +176,7 @@ def assert_rfs_finite(s, min_live=3):
     for leaf in (rfs.M, rfs.D, rate.alpha, rate.b, rate.h):
         a = np.asarray(leaf)[live]
         assert np.all(np.isfinite(a))
-    assert np.all(np.abs(np.asarray(rate.h)[live]) <= metric_lib.h_bound(rate.h.dtype))
+    assert np.all(np.abs(np.asarray(rate.h)[live]) <= metric_rules.h_bound(rate.h.dtype))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
