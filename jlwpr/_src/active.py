@@ -52,7 +52,7 @@ def first_free(active: jax.Array) -> tuple[jax.Array, jax.Array]:
 def select_active(
     w: jax.Array, size: int, thresh: jax.Array | float
 ) -> tuple[jax.Array, jax.Array]:
-    """A static-size active set of each row of activations, without sorting (spec §8).
+    """A static-size active set of each row of activations, without sorting (docs/algorithm.md §8).
 
     For each row of ``w`` (shape (O, K)) returns ``size`` distinct slot indices: the most and the
     second most active slot first, then the slots with w > ``thresh`` in index order, then

@@ -19,7 +19,7 @@ from .store import RFStore, fields, layout, put_rows
 def write_new(
     cfg: LWPRConfig, store: RFStore, active: jax.Array, rf: RFState, do: jax.Array
 ) -> tuple[RFStore, jax.Array, jax.Array]:
-    """Write one new RF per output into that output's first free slot, where ``do`` (spec §8).
+    """Write one new RF per output into that output's first free slot, where ``do`` (docs/algorithm.md §8).
 
     Cost O(n_out · size of one RF). When an output's capacity is full nothing is overwritten and
     the RF is refused. An RF with any non-finite float (a NaN or infinite centre, intercept,
@@ -72,7 +72,7 @@ def template_or_init(
     y: jax.Array,
     w_max: jax.Array,
 ) -> RFState:
-    """The new RF of the reference's creation rule at x̂ (spec §3.3, §5.2).
+    """The new RF of the reference's creation rule at x̂ (docs/algorithm.md §3.3, §5.2).
 
     If w_max > 0.1 w_gen and the most active RF ``tmpl`` is trustworthy, copy its D, M, α and
     nReg and its beta0; otherwise D = init_D, M = init_M, α = init_alpha, beta0 = ŷ,
@@ -92,7 +92,7 @@ def template_or_init(
 def prune_index(
     cfg: LWPRConfig, D_max: jax.Array, D_sec: jax.Array, i_max: jax.Array, i_sec: jax.Array
 ) -> jax.Array:
-    """Which of (i_max, i_sec), with metrics D_max, D_sec, to prune (spec §3.3).
+    """Which of (i_max, i_sec), with metrics D_max, D_sec, to prune (docs/algorithm.md §3.3).
 
     ``"narrower"`` (default, Matlab/doc): remove the larger trace(D); ``"wider"`` (C library):
     remove the smaller trace. Ties remove i_sec, as the C code does.

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 def distance(D: jax.Array, dx: jax.Array, diag_only: bool) -> jax.Array:
     """Squared Mahalanobis distance q = dxᵀ D dx of one RF.
 
-    O(N) for a diagonal metric (the reference pays O(N²) even then, spec §5.13).
+    O(N) for a diagonal metric (the reference pays O(N²) even then, docs/algorithm.md §5.13).
 
     Args:
       D: (N,) diagonal or (N, N) metric.
@@ -25,7 +25,7 @@ def distance(D: jax.Array, dx: jax.Array, diag_only: bool) -> jax.Array:
 
 
 def kernel(q: jax.Array, kind: str) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Activation w(q) and its derivatives w' = ∂w/∂q, w'' = ∂²w/∂q² (spec §3.1).
+    """Activation w(q) and its derivatives w' = ∂w/∂q, w'' = ∂²w/∂q² (docs/algorithm.md §3.1).
 
     Gaussian: w = exp(−q/2), w' = −w/2, w'' = w/4.
     BiSquare: a = 1 − q/4; w = a², w' = −a/2, w'' = 1/8 if a ≥ 0, else all 0.

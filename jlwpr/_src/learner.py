@@ -25,12 +25,12 @@ class Learner(NamedTuple):
 
     - ``init(params=None) -> state``: an empty model (``params``: ready-made, e.g. traced
       :class:`LWPRParams` under ``vmap``; default the factory's hyperparameters).
-    - ``update(state, x, y) -> (state, yp)``: one sample (spec §3); yp is the a-posteriori
+    - ``update(state, x, y) -> (state, yp)``: one sample (docs/algorithm.md §3); yp is the a-posteriori
       prediction.
     - ``fit(state, X, Y, *, chunk=1024) -> (state, Yp)``: ``update`` over a stream, in compiled
       chunks between which the model grows (``docs/growth.md``).
     - ``predict(state, x, *, cutoff=..., conf=False) -> (state, Prediction)``: the prediction
-      at x (spec §4). The plain learner returns the state unchanged; with a prior in
+      at x (docs/algorithm.md §4). The plain learner returns the state unchanged; with a prior in
       ``"taylor"`` mode a query far from every RF creates one (paper eq. 8).
 
     Called eagerly the functions grow the model when it needs room; inside ``jit``/``vmap``
@@ -44,13 +44,13 @@ class Learner(NamedTuple):
 
 
 def lwpr(n_in: int, n_out: int = 1, **options: Any) -> Learner:
-    """Plain LWPR (the reference algorithm, spec §3-§4) as a :class:`Learner`.
+    """Plain LWPR (the reference algorithm, docs/algorithm.md §3-§4) as a :class:`Learner`.
 
     Args:
       n_in: input dimension N.
       n_out: number of outputs.
       **options: the keywords of `jlwpr.init`: size ceilings, switches, ``dtype`` and the
-        hyperparameters of spec §2. They are validated here, before anything is traced.
+        hyperparameters of docs/algorithm.md §2. They are validated here, before anything is traced.
 
     Returns:
       The learner; ``learner.init()`` is ``jlwpr.init(n_in, n_out, **options)``, and

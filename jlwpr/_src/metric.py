@@ -36,7 +36,7 @@ def metric_gradient(
     e: jax.Array,
     s: jax.Array,
 ) -> MetricGradient:
-    """Gradient dJ/dM, curvature d²J/dM², transient multiplier and gates (spec §3.2c).
+    """Gradient dJ/dM, curvature d²J/dM², transient multiplier and gates (docs/algorithm.md §3.2c).
 
     Uses the post-update statistics of ``rf`` and the post-update projections ``s``; the
     whole step is gated by ``ok[0]``.
@@ -92,7 +92,7 @@ def update_metric(
     e: jax.Array,
     s: jax.Array,
 ) -> RFState:
-    """Gradient step on M through the metric optimizer, D := MᵀM, memory terms H, r (spec §3.2c).
+    """Gradient step on M through the metric optimizer, D := MᵀM, memory terms H, r (docs/algorithm.md §3.2c).
 
     Gated by n_data₁(1 − λ₁) > 0.1; the memory terms only for directions with
     n_data_j(1 − λ₁) > 0.1 (the reference uses λ₁ for every j).
@@ -121,7 +121,7 @@ def dist_derivatives(
     penalty: jax.Array,
     diag_only: bool,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Derivatives of w and of the penalty J2 = γ' Σ D_ij² with respect to M (spec §3.2c).
+    """Derivatives of w and of the penalty J2 = γ' Σ D_ij² with respect to M (docs/algorithm.md §3.2c).
 
     Full (upper-triangular, n ≤ m)::
 

@@ -1,4 +1,4 @@
-"""Distance-metric learning: derivatives of the LWPR cost and the optax update rule (spec §3.2c).
+"""Distance-metric learning: derivatives of the LWPR cost and the optax update rule (docs/algorithm.md §3.2c).
 
 The metric step is a gradient step on the Cholesky factor M with per-element learning rates. It is
 expressed as an optax chain (``metric_optimizer="reference"``)::
@@ -31,7 +31,7 @@ class LWPRRateState(NamedTuple):
 
 
 def scale_by_transient() -> optax.GradientTransformationExtraArgs:
-    """Multiply the gradient by the transient multiplier T = min(1, (sum_e2/E)⁴) (spec §3.2c).
+    """Multiply the gradient by the transient multiplier T = min(1, (sum_e2/E)⁴) (docs/algorithm.md §3.2c).
 
     Reads the extra argument ``transient`` (a scalar).
 
@@ -62,7 +62,7 @@ def _nan_to_zero(a: jax.Array) -> jax.Array:
 def scale_by_lwpr_rate(
     init_alpha: jax.Array, *, meta: bool = False, meta_rate: jax.Array | float = 250.0
 ) -> optax.GradientTransformationExtraArgs:
-    """Per-element rates, optional IDBD, and the ΔM safety rule of the reference (spec §3.2c).
+    """Per-element rates, optional IDBD, and the ΔM safety rule of the reference (docs/algorithm.md §3.2c).
 
     With g the (already T-scaled) gradient, T the transient multiplier and C = ∂²J/∂M²:
 
@@ -134,7 +134,7 @@ def reference_metric_optimizer(
     """The reference's metric rule as an optax chain: transient scaling, then rates + safety.
 
     Args:
-      init_alpha: initial per-element rates (``init_alpha`` of spec §2).
+      init_alpha: initial per-element rates (``init_alpha`` of docs/algorithm.md §2).
       meta: IDBD meta-learning of the rates.
       meta_rate: IDBD rate.
 

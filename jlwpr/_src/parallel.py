@@ -1,4 +1,4 @@
-"""Outputs learned in parallel: a multi-output model split into groups, one per device (spec §1).
+"""Outputs learned in parallel: a multi-output model split into groups, one per device (docs/algorithm.md §1).
 
 Each output has its own RF set and its own update, so a model of O outputs is exactly G models of
 O/G outputs each. `split_outputs` stacks the G models on a leading axis, `merge_outputs` undoes

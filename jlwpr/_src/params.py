@@ -1,4 +1,4 @@
-"""Hyperparameters (array leaves) and static configuration of an LWPR model (spec §2, §8)."""
+"""Hyperparameters (array leaves) and static configuration of an LWPR model (docs/algorithm.md §2, §8)."""
 
 from __future__ import annotations
 
@@ -22,19 +22,19 @@ class LWPRConfig:
 
     Attributes:
       n_in: input dimension N.
-      n_out: number of outputs (one independent RF set per output, spec §1).
+      n_out: number of outputs (one independent RF set per output, docs/algorithm.md §1).
       capacity: K_max, the number of RF slots per output.
       max_reg: R_max, the number of PLS directions stored per RF (the reference allows N).
       diag_only: diagonal distance metric (D, M, alpha stored as (N,) vectors, O(N) kernels).
-      meta: IDBD meta-learning of the metric learning rates (spec §3.2c).
+      meta: IDBD meta-learning of the metric learning rates (docs/algorithm.md §3.2c).
       update_D: adapt the distance metric at all.
-      kernel: ``"gaussian"`` or ``"bisquare"`` (spec §3.1).
+      kernel: ``"gaussian"`` or ``"bisquare"`` (docs/algorithm.md §3.1).
       active_size: size of the static active set (top-k of the activations) that an update
         or a prediction visits; RFs beyond the ``active_size`` most active ones are ignored.
       prune: ``"narrower"`` (doc/Matlab rule, default) or ``"wider"`` (the C library's rule).
       metric_optimizer: ``"reference"`` (the reference's rule, default) or the name of an
         optax optimizer in `METRIC_OPTIMIZERS`, run at the rate ``metric_rate`` of
-        :class:`LWPRParams` after the transient scaling (spec §3.2c; `jlwpr._src.metric`). A
+        :class:`LWPRParams` after the transient scaling (docs/algorithm.md §3.2c; `jlwpr._src.metric`). A
         name, not a callable: it hashes by value and a saved model records it.
       linear_cache: keep each RF's prediction as a linear model (``rf.lin``), so that a
         prediction without confidence is one pass over all slots. It pays where every step
@@ -104,7 +104,7 @@ jax.tree_util.register_static(LWPRConfig)
 
 
 class LWPRParams(NamedTuple):
-    """Numeric hyperparameters of spec §2, all array leaves (vmappable).
+    """Numeric hyperparameters of docs/algorithm.md §2, all array leaves (vmappable).
 
     Shapes: metric-shaped means (N,) for a diagonal metric, (N, N) for a full one.
     """
@@ -323,7 +323,7 @@ def alpha_from_init_alpha(init_alpha: Any, n_in: int, diag_only: bool) -> np.nda
 def make_params(
     n_in: int, n_out: int = 1, *, diag_only: bool = True, dtype: Any = None, **hyper: Any
 ) -> LWPRParams:
-    """Validate the hyperparameters of spec §2 and return them as an :class:`LWPRParams`.
+    """Validate the hyperparameters of docs/algorithm.md §2 and return them as an :class:`LWPRParams`.
 
     Args:
       n_in: input dimension N.

@@ -118,7 +118,7 @@ def advance_counters(cfg: LWPRConfig, params: LWPRParams, rf: RFState) -> RFStat
 def check_add_projection(
     cfg: LWPRConfig, params: LWPRParams, rf: RFState
 ) -> tuple[RFState, jax.Array]:
-    """Add PLS direction R+1 if the CV error of stage R fell enough (spec §3.2d).
+    """Add PLS direction R+1 if the CV error of stage R fell enough (docs/algorithm.md §3.2d).
 
     Condition: R < min(N, R_max), MSE_R < add_threshold · MSE_{R−1}, n_data_R > 0.99 n_data₁,
     n_data_R (1 − λ_R) > 0.5, with MSE_j = sum_e_cv2_j / sum_w_j + 1e-10. For R = 1 (only for

@@ -1,4 +1,4 @@
-"""Prediction with the cutoff, confidence bounds and the Jacobian (spec §4)."""
+"""Prediction with the cutoff, confidence bounds and the Jacobian (docs/algorithm.md §4)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from .store import RFStore, fields, layout, store_distances, take_rows
 def rf_predict(
     cfg: LWPRConfig, rf: RFState, x: jax.Array, w: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """One RF's prediction ŷ_k = β0 + Σ_{j≤R'} β_j s_j at x̂ and its variance σ_k² (spec §4).
+    """One RF's prediction ŷ_k = β0 + Σ_{j≤R'} β_j s_j at x̂ and its variance σ_k² (docs/algorithm.md §4).
 
     σ_k² = sum_e_cv2_{R'} / (sum_w_{R'} − SSp) · (1 + w Σ_{j≤R'} s_j² / SSs2_j).
     """
@@ -38,7 +38,7 @@ def _reduce(
     yk: jax.Array, sig2: jax.Array, wk: jax.Array, trust: jax.Array, cutoff: jax.Array, O: int,
     A: int,
 ) -> tuple[jax.Array, jax.Array]:
-    """Weighted prediction and confidence from the candidates' ŷ_k, σ_k², w_k (spec §4)."""
+    """Weighted prediction and confidence from the candidates' ŷ_k, σ_k², w_k (docs/algorithm.md §4)."""
     contrib = ((wk > cutoff) & trust).reshape(O, A)
     wk, yk, sig2 = wk.reshape(O, A), yk.reshape(O, A), sig2.reshape(O, A)
     wc = jnp.where(contrib, wk, 0.0)
@@ -57,7 +57,7 @@ def _reduce(
 def _combine(
     cfg: LWPRConfig, sub: RFState, wk: jax.Array, x: jax.Array, cutoff: jax.Array, O: int, A: int
 ) -> tuple[jax.Array, jax.Array]:
-    """Weighted prediction and confidence of the (O·A) candidate RFs ``sub`` (spec §4)."""
+    """Weighted prediction and confidence of the (O·A) candidate RFs ``sub`` (docs/algorithm.md §4)."""
     yk, sig2 = jax.vmap(lambda rf, ww: rf_predict(cfg, rf, x, ww))(sub, wk)
     return _reduce(yk, sig2, wk, sub.trustworthy, cutoff, O, A)
 
@@ -149,7 +149,7 @@ def slot_sums(
 
 
 def weighted_mean(sw: jax.Array, swy: jax.Array) -> jax.Array:
-    """ŷ = Σ w ŷ_k / Σ w, 0 where Σ w = 0 (spec §4)."""
+    """ŷ = Σ w ŷ_k / Σ w, 0 where Σ w = 0 (docs/algorithm.md §4)."""
     has = sw > 0
     return jnp.where(has, swy / jnp.where(has, sw, 1.0), 0.0)
 
@@ -163,7 +163,7 @@ def predict_store(
     conf: bool = True,
     q: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array | None, jax.Array]:
-    """All outputs' normalised prediction, confidence and w_max at normalised x̂ (spec §4).
+    """All outputs' normalised prediction, confidence and w_max at normalised x̂ (docs/algorithm.md §4).
 
     RFs with w > cutoff that are trustworthy contribute ŷ = Σ w_k ŷ_k / Σ w_k (0 if none);
     conf = sqrt(|Σ w σ² + Σ w ŷ_k² − (Σ w ŷ_k)²/Σ w|) / Σ w (1e20 if none).
@@ -236,7 +236,7 @@ def _predict_batch(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, con
 
 
 class Prediction(NamedTuple):
-    """What every prediction returns (spec §4); leaves of shape (..., n_out), raw units."""
+    """What every prediction returns (docs/algorithm.md §4); leaves of shape (..., n_out), raw units."""
 
     mean: jax.Array  #: ŷ = Σ w ŷ_k / Σ w over the trustworthy RFs with w > cutoff (0 if none).
     conf: jax.Array | None  #: confidence bound; None where it was not asked for.
@@ -251,7 +251,7 @@ def predict(
     conf: bool = False,
     dense: bool = False,
 ) -> Prediction:
-    """Predict at x (``lwpr_predict``, spec §4); x of shape (n_in,) or batched (B, n_in).
+    """Predict at x (``lwpr_predict``, docs/algorithm.md §4); x of shape (n_in,) or batched (B, n_in).
 
     Args:
       state: the model.
@@ -262,7 +262,7 @@ def predict(
         ``jax.vmap`` the single-query call over a large batch: vmap evaluates every query's
         pass over all slots at once (10,000 queries × 9,000 slots asked for 59 GB).
       cutoff: RFs with w ≤ cutoff are ignored (C++ default 0.001; Python/Matlab use 0).
-      conf: also compute the confidence bounds (spec §4). Without them, a model with
+      conf: also compute the confidence bounds (docs/algorithm.md §4). Without them, a model with
         ``linear_cache`` predicts in one pass over the linear models of all K_max RFs.
       dense: always visit all K_max RFs on the PLS path (otherwise an active set of
         ``active_size`` RFs, with an automatic fallback to all RFs when more than that have
@@ -294,9 +294,9 @@ def predict(
 def predict_jacobian(
     state: LWPRState, x: jax.Array, *, cutoff: float | jax.Array = 0.001
 ) -> tuple[jax.Array, jax.Array]:
-    """Prediction and its Jacobian ∂y/∂x by forward-mode autodiff (``lwpr_predict_J``, spec §4).
+    """Prediction and its Jacobian ∂y/∂x by forward-mode autodiff (``lwpr_predict_J``, docs/algorithm.md §4).
 
-    Autodiff of the prediction (over all RFs) gives exactly the spec's formula
+    Autodiff of the prediction (over all RFs) gives exactly the formula of docs/algorithm.md §4
     ∂y/∂x = (Σ_k [w_k slope_k + ŷ_k ∂w_k/∂x] − ŷ Σ_k ∂w_k/∂x) / Σ w, ∂w/∂x = 2w'D(x̂ − c),
     scaled by norm_out / norm_in (the set of contributing RFs held fixed).
 

@@ -3,7 +3,7 @@
 Sun de la Cruz, Kulić, Owen (2011), eq. 8 and Fig. 1: where a query x* has no RF with activation
 above w_gen, a new RF is created at x* whose local linear model is the first-order Taylor
 expansion of the prior f̂ there, ŷ(x) = f̂(x*) + ∂f̂/∂x(x*) (x − x*); elsewhere the standard LWPR
-prediction is used. The RF holds the Taylor model exactly (spec `lwpr.md` §9: one PLS direction
+prediction is used. The RF holds the Taylor model exactly (docs/algorithm.md §9: one PLS direction
 along the gradient, statistics seeded with κ pseudo-samples) and its metric starts at init_D.
 
 Alternatively (``mode="residual"``) the prior is a mean function and LWPR learns the residual
@@ -50,7 +50,7 @@ def create_from_prior(
 ) -> LWPRState:
     """Create, for every output whose w_max ≤ w_gen at x, an RF holding the prior's Taylor model.
 
-    Intercept b = f̂(x)/norm_out and slope g_j = ∂f̂/∂x_j(x) · norm_in_j / norm_out (spec §9), the
+    Intercept b = f̂(x)/norm_out and slope g_j = ∂f̂/∂x_j(x) · norm_in_j / norm_out (docs/algorithm.md §9), the
     Jacobian computed by ``jax.jacfwd`` or ``jax.jacrev`` only when some output creates an RF.
     The RF is trustworthy from birth (it predicts the prior's model, which needs no data); its
     metric is init_D with learning rates init_alpha. A full output refuses and counts it
@@ -121,7 +121,7 @@ def with_prior(
 
     ``mode="taylor"`` (the paper): ``predict`` creates, per output where no RF has w > w_gen,
     an RF at x holding f̂'s first-order Taylor model (seeded with κ = ``params.kappa``
-    pseudo-samples), then predicts as LWPR (spec §4), returning the new state. ``update``
+    pseudo-samples), then predicts as LWPR (docs/algorithm.md §4), returning the new state. ``update``
     creates such an RF for a training sample that would create one (instead of the reference's
     ŷ/template rule), then updates as usual; unlike the reference, the creating sample then
     also trains the new RF (at weight 1 against the prior's κ).
@@ -197,7 +197,7 @@ def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf):
         y, cf, w_max = predict_store(cfg, state.store, xn, cutoff, False, True, q)
         return state, Prediction(y * p.norm_out, cf * p.norm_out if conf else None, w_max)
     # one pass over all slots' linear models serves the creation check and the prediction; a
-    # new RF adds weight 1 and its intercept to its output's sums (spec §4, paper Fig. 1)
+    # new RF adds weight 1 and its intercept to its output's sums (docs/algorithm.md §4, paper Fig. 1)
     qmin, sw, swy = slot_sums(cfg, state.store, xn, cutoff)
     state, new, b = _create(state, x, xn, qmin, prior, jacobian, allow)
     made = jnp.any(new, axis=1)

@@ -24,7 +24,7 @@ class RFState(NamedTuple):
     active: jax.Array  #: () bool, slot holds a live RF.
     n_reg: jax.Array  #: () int32, number of live PLS directions R.
     trustworthy: jax.Array  #: () bool, sticky flag n_data₁ > 2N (or seeded by a given model).
-    seeded: jax.Array  #: () bool, created from a given linear model (spec §9).
+    seeded: jax.Array  #: () bool, created from a given linear model (docs/algorithm.md §9).
     c: jax.Array  #: (N,) centre.
     M: jax.Array  #: metric, Cholesky factor of D.
     D: jax.Array  #: metric, distance metric D = MᵀM.
@@ -87,7 +87,7 @@ def make_rf(
     slope: jax.Array | None = None,
     opt: Any = None,
 ) -> RFState:
-    """A fresh RF holding a given local model (spec §3.3; spec §9 when ``slope`` is given).
+    """A fresh RF holding a given local model (docs/algorithm.md §3.3; §9 when ``slope`` is given).
 
     Without ``slope`` (the reference's creation): centre c, metric (M, D, α), intercept beta0,
     ``n_reg`` directions u_j = p_j = e_j, SSs2_j = init_S2, sum_w_j = n_data_j = 1e-10,
@@ -207,9 +207,9 @@ def project(
 
 
 def last_trusted(rf: RFState, n_in: int) -> jax.Array:
-    """Whether the last PLS direction enters predictions: n_data_R > 2N (spec §5.7).
+    """Whether the last PLS direction enters predictions: n_data_R > 2N (docs/algorithm.md §5.7).
 
-    A seeded RF (spec §9) with a single direction uses it from birth.
+    A seeded RF (docs/algorithm.md §9) with a single direction uses it from birth.
     """
     last = jnp.maximum(rf.n_reg - 1, 0)
     return (rf.n_data[last] > 2 * n_in) | (rf.seeded & (rf.n_reg == 1))
@@ -223,7 +223,7 @@ def used_directions(rf: RFState, n_in: int) -> tuple[jax.Array, jax.Array]:
 
 
 def linear_model(cfg: LWPRConfig, rf: RFState) -> jax.Array:
-    """The RF's prediction as a linear model about its centre, cached in ``rf.lin`` (spec §4).
+    """The RF's prediction as a linear model about its centre, cached in ``rf.lin`` (docs/algorithm.md §4).
 
     ŷ_k(x̂) = β0 + Σ_{j≤R'} β_j s_j(x̂ − mean_x) is linear in x̂ (the z-recursion of
     :func:`project` is) and equals β0 at x̂ = mean_x, so ŷ_k(x̂) = a + bᵀ(x̂ − c) with b = ∇ŷ_k,

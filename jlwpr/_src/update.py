@@ -1,4 +1,4 @@
-"""The model update ``update(state, x, y)`` and ``fit`` over a stream (spec §3)."""
+"""The model update ``update(state, x, y)`` and ``fit`` over a stream (docs/algorithm.md §3)."""
 
 from __future__ import annotations
 
@@ -161,7 +161,7 @@ def update_impl(
 
 
 def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax.Array]:
-    """One LWPR update with the sample (x, y) (``lwpr_update``, spec §3).
+    """One LWPR update with the sample (x, y) (``lwpr_update``, docs/algorithm.md §3).
 
     Each output's RF set is updated independently. A sample with a non-finite entry in x or y
     is skipped and counted in ``n_skipped``; the state is otherwise unchanged. Called eagerly,
@@ -175,7 +175,7 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
 
     Returns:
       (state', yp): the new model and the a-posteriori prediction (n_out,) made during the
-      update (spec §3.4: only updated, trustworthy RFs; 0 if there are none).
+      update (docs/algorithm.md §3.4: only updated, trustworthy RFs; 0 if there are none).
     """
     as_sample(state.config, x, y, state.params.w_gen.dtype)  # raise before tracing
     if grow.is_traced(state, x, y):
@@ -232,7 +232,7 @@ def add_rf(
     *,
     output: int = 0,
 ) -> LWPRState:
-    """Create one RF at x for ``output`` holding a given local model (spec §3.3, §9).
+    """Create one RF at x for ``output`` holding a given local model (docs/algorithm.md §3.3, §9).
 
     In raw units the model is y(x') = value + slopeᵀ(x' − x). It is converted to normalised
     units (b = value/norm_out, g_j = slope_j · norm_in_j / norm_out) and written into the first

@@ -63,7 +63,7 @@ def test_pls_full_rank_matches_least_squares():
     )
     s, _ = jlwpr.fit(s, X, Y)
     assert int(s.rfs.n_reg[0, 0]) == 2
-    X, Y = X[1:], Y[1:]  # the creating sample does not train the RF (spec §5.1)
+    X, Y = X[1:], Y[1:]  # the creating sample does not train the RF (docs/algorithm.md §5.1)
     A = np.c_[X, np.ones(len(X))]
     coef = np.linalg.lstsq(A, Y, rcond=None)[0]
     Xt = rng.uniform(-1, 1, (200, 2))
@@ -88,7 +88,7 @@ def _J2_of_M(M, gp, diag):
 @pytest.mark.parametrize("diag", [True, False])
 @pytest.mark.parametrize("kind", ["gaussian", "bisquare"])
 def test_dist_derivatives_match_autodiff(diag, kind):
-    """∂w/∂M, ∂J2/∂M and the second derivatives equal jax.grad / jax.hessian (spec §3.2c)."""
+    """∂w/∂M, ∂J2/∂M and the second derivatives equal jax.grad / jax.hessian (docs/algorithm.md §3.2c)."""
     rng = np.random.default_rng(3)
     N = 3
     M = np.triu(rng.uniform(0.5, 1.5, (N, N))) if not diag else rng.uniform(0.5, 1.5, N)
@@ -113,7 +113,7 @@ def test_dist_derivatives_match_autodiff(diag, kind):
 def test_metric_gradient_matches_grad_of_cost_on_frozen_rf(diag):
     """dJ/dM of the update equals jax.grad of the per-sample cost on a frozen RF.
 
-    With fresh memory terms (H = r = 0) the cost of spec §3.2c reduces to
+    With fresh memory terms (H = r = 0) the cost of docs/algorithm.md §3.2c reduces to
     J(M) = (E' + w e_cv²)/(W' + w) + (w/W) γ' Σ D_ij², w = w(M), with the statistics E', W'
     before the sample frozen; its gradient is the reference's (w/W) ∂J2/∂M + (dJ1/dw) ∂w/∂M.
     """
@@ -148,7 +148,7 @@ def test_metric_gradient_matches_grad_of_cost_on_frozen_rf(diag):
 
 
 def _numpy_predict_and_jacobian(s, x, cutoff):
-    """Spec §4 formulas, written independently with NumPy (one output)."""
+    """docs/algorithm.md §4 formulas, written independently with NumPy (one output)."""
     r = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), s.rfs)
     cfg = s.config
     N = cfg.n_in
@@ -187,7 +187,7 @@ def _numpy_predict_and_jacobian(s, x, cutoff):
 
 @pytest.mark.parametrize("diag", [True, False])
 def test_jacobian_matches_spec_formula_and_finite_differences(diag):
-    """Autodiff Jacobian = spec §4 formula (independent NumPy code) = central differences."""
+    """Autodiff Jacobian = docs/algorithm.md §4 formula (independent NumPy code) = central differences."""
     X, Y = cross_data("B", 1)
     s = jlwpr.init(
         2,
@@ -228,7 +228,7 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
 @pytest.mark.parametrize("n_in", [1, 3])
 @pytest.mark.parametrize("diag", [True, False])
 def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
-    """``add_rf`` with a slope: the RF predicts b + gᵀ(x − c) exactly and its Jacobian is g (spec §9)."""
+    """``add_rf`` with a slope: the RF predicts b + gᵀ(x − c) exactly and its Jacobian is g (docs/algorithm.md §9)."""
     rng = np.random.default_rng(6)
     norm_in = rng.uniform(0.5, 2.0, n_in)
     s = jlwpr.init(
@@ -271,6 +271,6 @@ def test_seeded_rf_keeps_its_model_under_consistent_data():
     s, yp = jlwpr.fit(s, X, b + (X - c) @ g)
     assert int(jlwpr.num_rfs(s)[0]) == 1
     Xt = c + rng.uniform(-0.3, 0.3, (20, 2))
-    # incremental PLS moves u slightly towards Σ_x g (spec §3.2b), so not to machine precision
+    # incremental PLS moves u slightly towards Σ_x g (docs/algorithm.md §3.2b), so not to machine precision
     yp = np.asarray(jlwpr.predict(s, Xt).mean)[:, 0]
     np.testing.assert_allclose(yp, b + (Xt - c) @ g, atol=0.05)

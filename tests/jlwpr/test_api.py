@@ -310,7 +310,7 @@ def test_long_run_short_variant():
 
 @pytest.mark.slow
 def test_long_run_million_updates():
-    """10⁶ updates on a smooth stream (spec issue: no NaN, bounded RF count)."""
+    """10⁶ updates on a smooth stream (no NaN, a bounded RF count)."""
     _long_run(1_000_000)
 
 

@@ -57,7 +57,7 @@ def test_all_slots_rows_equal_vmapped_rf_predict(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_cached_linear_models_equal_the_pls_projections(dtype):
-    """rf.lin = (a, b) reproduces each RF's PLS prediction (spec §4), and the one-pass
+    """rf.lin = (a, b) reproduces each RF's PLS prediction (docs/algorithm.md §4), and the one-pass
     prediction over them equals the confidence path's, which projects with U and P."""
     if dtype == np.float64 and not jax.config.jax_enable_x64:
         pytest.skip("x64 disabled")

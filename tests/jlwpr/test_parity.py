@@ -1,4 +1,4 @@
-"""Parity of jlwpr with the reference figures of spec §7 (cross function A/B/C, 1-D case)."""
+"""Parity of jlwpr with the reference figures of docs/algorithm.md §7 (cross function A/B/C, 1-D case)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -40,13 +40,13 @@ def test_cross_parity(fitted):
     assert np.mean(errs) <= m + 3 * sd
     assert max(errs) <= m + 5 * sd
     assert abs(np.mean(counts) - nrf) <= 0.25 * nrf
-    # spec §7: every RF ends with nReg = 2 (the maximum for N = 2)
+    # docs/algorithm.md §7: every RF ends with nReg = 2 (the maximum for N = 2)
     s = unstack(S, 0)
     assert np.all(np.asarray(s.rfs.n_reg)[np.asarray(s.rfs.active)] == 2)
 
 
 def test_cross_confidence_coverage(fitted):
-    """Config C: ≥ 95 % of grid points have |error| ≤ conf; median conf ≈ 0.13 (spec §7)."""
+    """Config C: ≥ 95 % of grid points have |error| ≤ conf; median conf ≈ 0.13 (docs/algorithm.md §7)."""
     config, S = fitted
     if config != "C":
         pytest.skip("coverage is a config-C figure")
@@ -59,7 +59,7 @@ def test_cross_confidence_coverage(fitted):
 
 
 def test_far_from_data_is_zero_with_huge_conf(fitted):
-    """Far from any RF the prediction is exactly 0 with conf = 1e20 (spec §5.6)."""
+    """Far from any RF the prediction is exactly 0 with conf = 1e20 (docs/algorithm.md §5.6)."""
     _, S = fitted
     s = unstack(S, 0)
     p, c, _ = jlwpr.predict(s, jnp.array([50.0, -50.0]), conf=True)
@@ -67,7 +67,7 @@ def test_far_from_data_is_zero_with_huge_conf(fitted):
 
 
 def test_onedim_parity():
-    """matlab/test_lwpr_1D.m: nMSE in the reference range, ≈21 RFs, calibrated conf (spec §7)."""
+    """matlab/test_lwpr_1D.m: nMSE in the reference range, ≈21 RFs, calibrated conf (docs/algorithm.md §7)."""
     xt = np.linspace(0, 10, 500)
     yt = 5 + onedim_f(xt)
     errs, counts, ratios = [], [], []

@@ -1,4 +1,4 @@
-"""Prior-knowledge RFs (paper eq. 8, Fig. 1; spec lwpr.md section 9) and the residual mode."""
+"""Prior-knowledge RFs (paper eq. 8, Fig. 1; docs/algorithm.md §9) and the residual mode."""
 
 from __future__ import annotations
 
