@@ -29,7 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import grow
 from .params import as_stream
 from .state import LWPRState, empty_search
-from .update import _fit_chunk, fit
+from .update import fit, fit_chunk
 
 _WHOLE = ("store", "params", "n_data", "n_skipped", "search", "config")  #: not per-output counters
 
@@ -107,7 +107,7 @@ def _sharded_fit(devices: tuple[jax.Device, ...]):
     split = NamedSharding(mesh, PartitionSpec("outputs"))
     whole = NamedSharding(mesh, PartitionSpec())
     return jax.jit(
-        jax.vmap(_fit_chunk, in_axes=(0, None, 0, None)),
+        jax.vmap(fit_chunk, in_axes=(0, None, 0, None)),
         in_shardings=(split, whole, split, whole),
         out_shardings=(split, split),
     )

@@ -207,14 +207,14 @@ def fit(
     """
     X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
     if grow.is_traced(state, X, Y):
-        return _fit_chunk(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
+        return fit_chunk(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    return grow.fit_chunked(_fit_chunk, state, X, Y, chunk)
+    return grow.fit_chunked(fit_chunk, state, X, Y, chunk)
 
 
 @jax.jit
-def _fit_chunk(
+def fit_chunk(
     state: LWPRState, X: jax.Array, Y: jax.Array, valid: jax.Array
 ) -> tuple[LWPRState, jax.Array]:
     """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``."""
