@@ -47,14 +47,11 @@ def normalise_config(cfg: dict[str, Any]) -> dict[str, Any]:
     out = {k: float(np.asarray(cfg[k])) for k in TRACED if k != "init_D" and k in cfg}
     if "init_D" in cfg:
         out["init_D"] = init_D_value(cfg["init_D"])
-    if "prior" in cfg:
-        if cfg["prior"] not in PRIOR_KINDS:
-            raise ValueError(f"prior must be one of {PRIOR_KINDS}, got {cfg['prior']!r}")
-        out["prior"] = str(cfg["prior"])
-    if "mode" in cfg:
-        if cfg["mode"] not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {cfg['mode']!r}")
-        out["mode"] = str(cfg["mode"])
+    for k, values in (("prior", PRIOR_KINDS), ("mode", MODES)):
+        if k in cfg:
+            if cfg[k] not in values:
+                raise ValueError(f"{k} must be one of {values}, got {cfg[k]!r}")
+            out[k] = str(cfg[k])
     return {k: out[k] for k in AXES if k in out}
 
 
