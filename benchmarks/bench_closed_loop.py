@@ -33,9 +33,10 @@ import numpy as np  # noqa: E402
 import dynamics  # noqa: E402
 from benchmarks.timing import compiled, machine, timed  # noqa: E402
 from sweeps import protocol as proto  # noqa: E402
-from sweeps.closed_loop import LoopParams, Reference, make_closed_loop  # noqa: E402
+from sweeps.cli import controller_names  # noqa: E402
+from sweeps.closed_loop import DT_CONTROL, LoopParams, Reference, make_closed_loop  # noqa: E402
 from sweeps.control import default_gains  # noqa: E402
-from sweeps.paper import _loop_configs  # noqa: E402
+from sweeps.paper import loop_configs  # noqa: E402
 from sweeps.settings import Settings, init_lwpr, normalisation  # noqa: E402
 from sweeps.trajectory import SPEEDS, joint_trajectory  # noqa: E402
 
@@ -53,15 +54,14 @@ def main(argv=None) -> int:
     settings = Settings.from_json(a.config)
     robot = dynamics.puma560()
     model = dynamics.perturb(robot, scale=settings.model_scale)
-    traj, _ = joint_trajectory(robot, SPEEDS["slow"], 1.0 / 400.0)
+    traj, _ = joint_trajectory(robot, SPEEDS["slow"], DT_CONTROL)
     ref = Reference(traj.q, traj.qd, traj.qdd)
     tau = jax.vmap(lambda x, y, z: dynamics.inverse_dynamics(model, x, y, z))(traj.q, traj.qd, traj.qdd)
     norm_in, norm_out = normalisation(traj, np.abs(np.asarray(tau)).max(0))
-    params = LoopParams(default_gains(model, traj.q[0], omega=settings.omega, zeta=settings.zeta),
-                        jnp.asarray(settings.kappa))
+    params = LoopParams(default_gains(model, traj.q[0], omega=settings.omega, zeta=settings.zeta))
     chunk = 864
     out = {}
-    for cfg in _loop_configs([c for c in a.controllers.split(",") if c], a.plant):
+    for cfg in loop_configs(controller_names(a.controllers), a.plant):
         loop = make_closed_loop(robot, cfg)
         lw = init_lwpr(settings, norm_in, norm_out) if cfg.controller == "lwpr" else None
         s0 = loop.init(traj.q[0], jnp.zeros(6), lw)
