@@ -2,11 +2,12 @@
 
 Usage::
 
-    python benchmarks/bench_growth.py [--samples 48000] [--outputs 6] [--out FILE.json]
+    python -m benchmarks.bench_growth [--samples 48000] [--outputs 6] [--out FILE.json]
 
 The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
 init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread. It
-prints the wall time of the first pass from an empty model (compilations and growth included),
+prints the wall time of the first pass from an empty model (compilations and growth included;
+the seconds spent compiling apart),
 the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
 its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
 time of one batched prediction of 10,000 queries (first call and again). The same script runs unchanged on
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 from dynamics.runtime import configure
 
@@ -34,6 +34,7 @@ def main(argv=None) -> dict:
 
     import dynamics
     import jlwpr
+    from benchmarks.timing import timed
 
     X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), args.samples, seed=0)
     Y = Y[:, : args.outputs]
@@ -42,31 +43,25 @@ def main(argv=None) -> dict:
     Xtr, Ytr = X[~test], Y[~test]
     state = jlwpr.init(18, args.outputs, capacity=1500, init_D=0.25, w_gen=0.2, init_alpha=50.0,
                        norm_in=X.std(0), norm_out=Y.std(0))
-    t0 = time.perf_counter()
-    state, yp = jlwpr.fit(state, Xtr, Ytr)
-    jax.block_until_ready(yp)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    again, yp = jlwpr.fit(state, Xtr, Ytr)
-    jax.block_until_ready(yp)
-    steady = time.perf_counter() - t0
-    pred = np.asarray(jlwpr.predict(state, X[test]))
+    run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # the first pass, from the empty model
+    (state, _), first, first_compile = run.result, run.first_s, run.compile_s
+    run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # a second pass, from the trained model
+    again, steady, steady_compile = run.result[0], run.first_s, run.compile_s
+    pred = np.asarray(jlwpr.predict(state, X[test]).mean)
     nmse = np.mean((pred - Y[test]) ** 2, 0) / Y[test].var(0)
     queries = np.resize(X, (10000, 18))
-    t0 = time.perf_counter()
-    jax.block_until_ready(jlwpr.predict(state, queries))
-    predict_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(jlwpr.predict(state, queries))
-    predict_again = time.perf_counter() - t0
+    run = timed(lambda s, q: jlwpr.predict(s, q).mean, state, queries, repeat=1)
+    predict_first, predict_again = run.first_s, run.steady_s
     cfg = again.config
     store_bytes = sum(a.nbytes for a in jax.tree_util.tree_leaves(state.store))
     out = dict(
         samples=int(len(Xtr)),
         outputs=args.outputs,
         first_pass_s=first,
+        first_pass_compile_s=first_compile,
         first_pass_per_s=len(Xtr) / first,
         steady_per_s=len(Xtr) / steady,
+        second_pass_compile_s=steady_compile,
         sizes=dict(capacity=cfg.capacity, max_reg=cfg.max_reg, active_size=cfg.top_k),
         n_rfs=np.asarray(jlwpr.num_rfs(state)).tolist(),
         n_refused=np.asarray(state.n_refused).tolist(),
@@ -78,7 +73,7 @@ def main(argv=None) -> dict:
         jax=jax.__version__,
     )
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
-          f"({out['first_pass_per_s']:.0f}/s incl. compilation), steady {out['steady_per_s']:.0f}"
+          f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling), steady {out['steady_per_s']:.0f}"
           f" samples/s; sizes {out['sizes']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
           f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}; "
           f"{out['bytes_per_slot']:.0f} bytes per slot; predict 10,000 queries: "

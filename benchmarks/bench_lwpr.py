@@ -3,13 +3,14 @@ Puma 560 inverse-dynamics stream (time-ordered sum-of-sines joint trajectories).
 
 Usage::
 
-    python benchmarks/bench_lwpr.py [--quick] [--cpu-devices N] [--linear-cache]
+    python -m benchmarks.bench_lwpr [--quick] [--cpu-devices N] [--linear-cache]
                                     [--out benchmarks/results_lwpr.json]
 
 The CPU is split into ``--cpu-devices`` host devices (default: one per core); the single-model
 figures run on the first, and the six outputs are also fitted split over all of them
 (`jlwpr.fit_parallel`). Prints the figures and writes them as JSON. Compile time is measured
-separately from run time (every timed call is preceded by a warm-up call of the same shapes).
+separately from run time (`benchmarks.timing`: every timed call is preceded by a first call of
+the same shapes, or compiled ahead of time).
 """
 
 from __future__ import annotations
@@ -17,13 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 if "--single-thread" in sys.argv:  # must precede the first import of jax
     os.environ["XLA_FLAGS"] = (
@@ -49,25 +46,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import jlwpr  # noqa: E402
+from benchmarks.timing import compiled, machine, timed  # noqa: E402
 
 F32 = jnp.float32
-
-
-def _block(x):
-    return jax.tree_util.tree_map(lambda a: a.block_until_ready(), x)
-
-
-def timed(fn, *args, repeat: int = 1):
-    """(result, compile+first-run seconds, steady-state seconds per call)."""
-    t0 = time.perf_counter()
-    out = _block(fn(*args))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = _block(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return out, first, best
 
 
 # ----------------------------------------------------------------------------------------------
@@ -111,17 +92,19 @@ def bench_cross(quick: bool):
         rng = np.random.default_rng(sd)
         X = rng.uniform(-1, 1, (20000, 2))
         Y = cross(X) + rng.uniform(-0.05, 0.05, 20000)
-        (s, _), first, t = timed(jlwpr.fit, s0, jnp.asarray(X, F32), jnp.asarray(Y, F32))
-        p, pf, pt = timed(lambda s, G: jlwpr.predict(s, G), s, jnp.asarray(G, F32), repeat=3)
-        pc, _, pct = timed(
+        fit = timed(jlwpr.fit, s0, jnp.asarray(X, F32), jnp.asarray(Y, F32), repeat=1)
+        s, t = fit.result[0], fit.steady_s
+        pred = timed(lambda s, G: jlwpr.predict(s, G).mean, s, jnp.asarray(G, F32), repeat=3)
+        p, pt = pred.result, pred.steady_s
+        pct = timed(
             lambda s, G: jlwpr.predict(s, G, conf=True), s, jnp.asarray(G, F32), repeat=3
-        )
+        ).steady_s
         res["nmse"].append(float(np.mean((YT - np.asarray(p)[:, 0]) ** 2) / np.var(YT)))
         res["n_rfs"].append(int(jlwpr.num_rfs(s)[0]))
         res.setdefault("fit_updates_per_s", []).append(20000 / t)
         res.setdefault("predict_per_s", []).append(len(G) / pt)
         res.setdefault("predict_conf_per_s", []).append(len(G) / pct)
-        res.setdefault("fit_compile_s", first - t)
+        res.setdefault("fit_compile_s", fit.compile_s)
     return {k: (float(np.mean(v)) if isinstance(v, list) else v) for k, v in res.items()} | {
         "nmse_sd": float(np.std(res["nmse"])),
         "n_rfs_sd": float(np.std(res["n_rfs"])),
@@ -168,29 +151,27 @@ def bench_puma(
         **hyper,
     )
     Xj, Yj = jnp.asarray(Xtr, F32), jnp.asarray(Ytr, F32)
-    t0 = time.perf_counter()
-    c = jax.jit(jlwpr.fit).lower(s6, Xj, Yj).compile()
-    out["fit6_compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s6f, _ = _block(c(s6, Xj, Yj))
-    t6 = time.perf_counter() - t0
+    c, out["fit6_compile_s"] = compiled(jlwpr.fit, s6, Xj, Yj)
+    run = timed(c, s6, Xj, Yj, repeat=0)  # one call, timed
+    s6f, t6 = run.result[0], run.first_s
     out["fit6_samples_per_s"] = n_train / t6
-    P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, F32)), np.float64)
+    P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, F32)).mean, np.float64)
     out["nmse_per_output"] = (np.mean((P - Yte) ** 2, 0) / np.var(Yte, 0)).tolist()
     out["n_rfs_per_output"] = np.asarray(jlwpr.num_rfs(s6f)).tolist()
     out["n_refused"] = np.asarray(s6f.n_refused).tolist()
     out["n_saturated"] = np.asarray(s6f.n_saturated).tolist()
     out["n_reg_mean"] = float(np.asarray(s6f.rfs.n_reg)[np.asarray(s6f.rfs.active)].mean())
-    pf = jax.jit(lambda s, x: jlwpr.predict(s, x))
+    pf = jax.jit(lambda s, x: jlwpr.predict(s, x).mean)
     Xte_j = jnp.asarray(Xte, F32)
-    _, _, tp = timed(pf, s6f, Xte_j, repeat=2)
+    tp = timed(pf, s6f, Xte_j, repeat=2).steady_s
     out["predict6_per_s_batched"] = len(Xte) / tp
     if jax.device_count() > 1:  # the six outputs split over the host devices, one group each
-        (sp, _), first, tpar = timed(jlwpr.fit_parallel, s6, Xj, Yj)
+        par = timed(jlwpr.fit_parallel, s6, Xj, Yj, repeat=1)
+        sp, tpar = par.result[0], par.steady_s
         out["fit6_parallel_devices"] = jlwpr.groups_for(6, jax.device_count())
-        out["fit6_parallel_compile_s"] = first - tpar
+        out["fit6_parallel_compile_s"] = par.compile_s
         out["fit6_parallel_samples_per_s"] = n_train / tpar
-        Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, F32)), np.float64)
+        Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, F32)).mean, np.float64)
         out["fit6_parallel_max_abs_diff"] = float(np.max(np.abs(Pp - P)))
 
     # one output (joint 1), the target of ≥ 20k updates/s at ≈ 500 RFs
@@ -205,35 +186,31 @@ def bench_puma(
         **hyper,
     )
     Y1 = Yj[:, :1]
-    t0 = time.perf_counter()
-    c1 = jax.jit(jlwpr.fit).lower(s1, Xj, Y1).compile()
-    out["fit1_compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s1f, _ = _block(c1(s1, Xj, Y1))
-    out["fit1_updates_per_s"] = n_train / (time.perf_counter() - t0)
+    c1, out["fit1_compile_s"] = compiled(jlwpr.fit, s1, Xj, Y1)
+    run = timed(c1, s1, Xj, Y1, repeat=0)  # one call, timed
+    s1f = run.result[0]
+    out["fit1_updates_per_s"] = n_train / run.first_s
     out["fit1_n_rfs"] = int(jlwpr.num_rfs(s1f)[0])
     # steady state: re-feed the last 5000 samples to the trained model
     m = min(5000, n_train)
-    (s1g, _), _, tr = timed(jlwpr.fit, s1f, Xj[-m:], Y1[-m:])
+    tr = timed(jlwpr.fit, s1f, Xj[-m:], Y1[-m:], repeat=1).steady_s
     out["fit1_steady_updates_per_s"] = m / tr
-    _, _, tp1 = timed(pf, s1f, Xte_j, repeat=2)
+    tp1 = timed(pf, s1f, Xte_j, repeat=2).steady_s
     out["predict1_per_s_batched"] = len(Xte) / tp1
 
     # per-call update / predict (python loop over jitted calls)
     k = 200 if quick else 1000
-    s = s1f
-    s, _ = _block(jlwpr.update(s, Xj[0], Y1[0]))
-    t0 = time.perf_counter()
-    for i in range(k):
-        s, yp = jlwpr.update(s, Xj[i], Y1[i])
-    _block(yp)
-    out["update1_per_call_per_s"] = k / (time.perf_counter() - t0)
-    _block(jlwpr.predict(s1f, Xte_j[0]))
-    t0 = time.perf_counter()
-    for i in range(k):
-        yp = jlwpr.predict(s1f, Xte_j[i])
-    _block(yp)
-    out["predict1_per_call_per_s"] = k / (time.perf_counter() - t0)
+
+    def updates(s):
+        for i in range(k):
+            s, _ = jlwpr.update(s, Xj[i], Y1[i])
+        return s
+
+    def predictions(s):
+        return [jlwpr.predict(s, Xte_j[i]).mean for i in range(k)]
+
+    out["update1_per_call_per_s"] = k / timed(updates, s1f, repeat=1).steady_s
+    out["predict1_per_call_per_s"] = k / timed(predictions, s1f, repeat=1).steady_s
 
     # vmapped learners (one output each, different init_D), shorter stream
     mv = 2000
@@ -261,12 +238,9 @@ def bench_puma(
             return jlwpr.fit(st, X, Y)
 
         fv = jax.jit(jax.vmap(run))
-        t0 = time.perf_counter()
-        cv = fv.lower(Pb).compile()
-        out[f"vmap{B}_compile_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        sv, _ = _block(cv(Pb))
-        dt = time.perf_counter() - t0
+        cv, out[f"vmap{B}_compile_s"] = compiled(fv, Pb)
+        run = timed(cv, Pb, repeat=0)  # one call, timed
+        sv, dt = run.result[0], run.first_s
         out[f"vmap{B}_updates_per_s_total"] = B * mv / dt
         out[f"vmap{B}_n_rfs_mean"] = float(np.mean(np.asarray(jlwpr.num_rfs(sv))))
     return out
@@ -297,12 +271,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     n_train = a.n_train or (10_000 if a.quick else 50_000)
     res = dict(
-        machine=dict(
-            platform=platform.platform(),
-            cpus=os.cpu_count(),
-            jax=jax.__version__,
-            backend=jax.default_backend(),
-        ),
+        machine=machine(),
         quick=a.quick,
         single_thread=a.single_thread,
         devices=jax.device_count(),
@@ -317,7 +286,7 @@ def main(argv=None):
         )
         print(json.dumps({"puma18": res["puma18"]}, indent=1))
     if a.prior:
-        import bench_prior
+        from benchmarks import bench_prior
 
         res["prior"] = bench_prior.run(a.quick)
     res["load_average_after"] = os.getloadavg()

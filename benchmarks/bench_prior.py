@@ -8,15 +8,13 @@
 
 Prints tables and writes JSON (default ``benchmarks/results_prior.json``). Usage::
 
-    python benchmarks/bench_prior.py [--quick] [--out PATH]
+    python -m benchmarks.bench_prior [--quick] [--out PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import time
 
 from dynamics.runtime import configure
 
@@ -27,37 +25,26 @@ import numpy as np  # noqa: E402
 
 import dynamics  # noqa: E402
 import jlwpr  # noqa: E402
+from benchmarks.timing import machine, timed  # noqa: E402
 
 LEARNER = dict(capacity=1024, max_reg=2, active_size=32, init_D=2.0, w_gen=0.2, init_alpha=10.0)
 KAPPA = 10.0
 
 
-def median_time(fn, *args, repeats=200):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 def bench_creation(model, norm):
-    learner = jlwpr.prior_learner(dynamics.make_prior(model, "full"), kappa=KAPPA)
-    empty = jlwpr.init(18, 6, norm_in=norm, **LEARNER)
+    base = jlwpr.lwpr(18, 6, norm_in=norm, kappa=KAPPA, **LEARNER)
+    learner = jlwpr.with_prior(base, dynamics.make_prior(model, "full"))
+    empty = learner.init()
     x = np.asarray(dynamics.sum_of_sines_stream(dynamics.puma560(), 1)[0][0])
-    _, with_rf = learner.predict(empty, x)
-    t0 = time.perf_counter()
-    jax.block_until_ready(learner.predict(empty, x))
-    compile_s = time.perf_counter() - t0
-    creating = median_time(learner.predict, empty, x)
-    reusing = median_time(learner.predict, with_rf, x)
-    plain = median_time(lambda s, x: jlwpr.predict(s, x), with_rf, x)
+    creating = timed(learner.predict, empty, x, repeat=200, stat="median")
+    with_rf = creating.result[0]
+    reusing = timed(learner.predict, with_rf, x, repeat=200, stat="median")
+    plain = timed(lambda s, x: jlwpr.predict(s, x).mean, with_rf, x, repeat=200, stat="median")
     rows = dict(
-        creating_us=1e6 * creating,
-        not_creating_us=1e6 * reusing,
-        plain_predict_us=1e6 * plain,
-        compile_s=compile_s,
+        creating_us=1e6 * creating.steady_s,
+        not_creating_us=1e6 * reusing.steady_s,
+        plain_predict_us=1e6 * plain.steady_s,
+        compile_s=creating.compile_s,
     )
     print("prediction that creates 6 prior RFs: {creating_us:8.1f} us".format(**rows))
     print("prediction that creates none:        {not_creating_us:8.1f} us".format(**rows))
@@ -66,8 +53,8 @@ def bench_creation(model, norm):
 
 
 def nmse(learner, state, X, Y):
-    run = jax.jit(lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x)[::-1], s, xs)[1])
-    return np.mean((np.asarray(run(state, X)) - Y) ** 2, 0) / Y.var(0)
+    run = jax.jit(lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x), s, xs)[1])
+    return np.mean((np.asarray(run(state, X).mean) - Y) ** 2, 0) / Y.var(0)
 
 
 def bench_learning(robot, model, n, checkpoints, norm):
@@ -82,23 +69,23 @@ def bench_learning(robot, model, n, checkpoints, norm):
     bounds = np.linspace(0, n, checkpoints + 1).astype(int)
     out = {}
     for name, (prior, mode) in runs.items():
-        learner = jlwpr.prior_learner(prior, kappa=KAPPA, mode=mode)
-        state = jlwpr.init(18, 6, norm_in=norm, **LEARNER)
-        curve, wall = [], 0.0
+        base = jlwpr.lwpr(18, 6, norm_in=norm, kappa=KAPPA, **LEARNER)
+        learner = jlwpr.with_prior(base, prior, mode=mode)
+        state = learner.init()
+        curve, wall, compile_s = [], 0.0, 0.0
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             if lo == 0:
                 curve.append(dict(samples=0, nmse=nmse(learner, state, Xte, Yte).tolist(), rfs=0))
-            t = time.perf_counter()
-            state, _ = jax.block_until_ready(learner.fit(state, Xtr[lo:hi], Ytr[lo:hi]))
-            wall += time.perf_counter() - t
+            run = timed(learner.fit, state, Xtr[lo:hi], Ytr[lo:hi], repeat=0)  # one call, timed
+            state, wall, compile_s = run.result[0], wall + run.first_s, compile_s + run.compile_s
             e = nmse(learner, state, Xte, Yte)
             curve.append(
                 dict(
                     samples=int(hi), nmse=e.tolist(), rfs=np.asarray(jlwpr.num_rfs(state)).tolist()
                 )
             )
-        out[name] = dict(curve=curve, train_wall_s=wall)
-        print(f"\n{name}: (training wall time {wall:.1f} s, compile included)")
+        out[name] = dict(curve=curve, train_wall_s=wall, train_compile_s=compile_s)
+        print(f"\n{name}: (training wall time {wall:.1f} s, {compile_s:.1f} s of it compiling)")
         print("  samples  mean nMSE   per joint")
         for c in curve:
             print(f"  {c['samples']:7d}  {np.mean(c['nmse']):8.4f}   {np.round(c['nmse'], 4)}")
@@ -120,8 +107,7 @@ def run(quick: bool) -> dict:
         settings=dict(LEARNER, kappa=KAPPA, stream_samples=n, rate_hz=100.0, norm_in="stream std"),
         creation=bench_creation(model, norm),
         learning=bench_learning(robot, model, n, 3 if quick else 5, norm),
-        devices=[str(d) for d in jax.devices()],
-        load_average=os.getloadavg(),
+        machine=machine(),
     )
 
 

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_sarcos.py [--data PATH] [--passes 6] [--seeds 1] [--out FILE.json]
+    python -m benchmarks.bench_sarcos [--data PATH] [--passes 6] [--seeds 1] [--out FILE.json]
 
 The data is the 4,449-row SARCOS test file (``docs/data.md``: where to get it): 21 inputs
 (q, q̇, q̈ of a 7-DOF arm) and 7 torques. Per seed s: a fixed random split (seed s) into 3,559
@@ -20,18 +20,12 @@ import argparse
 import json
 import os
 import subprocess
-import time
 
 from dynamics.runtime import configure
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_DATA = os.path.join(ROOT, "..", "shared", "data", "sarcos", "sarcos_inv_test.mat")
 N_TRAIN = 3559
-COMPILE_EVENTS = (  # jax.monitoring durations that make up a compilation
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration",
-    "/jax/core/compile/backend_compile_duration",
-)
 
 
 def code_version() -> str:
@@ -48,18 +42,11 @@ def code_version() -> str:
 
 
 def run_seed(data, seed: int, passes: int) -> dict:
-    import jax
     import numpy as np
 
     import jlwpr
+    from benchmarks.timing import timed
 
-    compile_s = [0.0]
-
-    def on_duration(event, secs, **_):
-        if event in COMPILE_EVENTS:
-            compile_s[0] += secs
-
-    jax.monitoring.register_event_duration_secs_listener(on_duration)
     rng = np.random.default_rng(seed)
     perm = rng.permutation(len(data))
     X, Y = data[:, :21], data[:, 21:28]
@@ -69,14 +56,12 @@ def run_seed(data, seed: int, passes: int) -> dict:
     pass_s, pass_compile_s, curve = [], [], []
     for _ in range(passes):
         order = rng.permutation(N_TRAIN)
-        c0, t0 = compile_s[0], time.perf_counter()
-        state, yp = jlwpr.fit(state, Xtr[order], Ytr[order])
-        jax.block_until_ready((state, yp))
-        pass_s.append(time.perf_counter() - t0)
-        pass_compile_s.append(compile_s[0] - c0)
-        pred = np.asarray(jlwpr.predict(state, Xte))
+        run = timed(jlwpr.fit, state, Xtr[order], Ytr[order], repeat=0)  # one call, timed
+        state, yp = run.result
+        pass_s.append(run.first_s)
+        pass_compile_s.append(run.compile_s)
+        pred = np.asarray(jlwpr.predict(state, Xte).mean)
         curve.append((np.mean((pred - Yte) ** 2, 0) / Yte.var(0)).tolist())
-    jax.monitoring.unregister_event_duration_listener(on_duration)
     total, comp = sum(pass_s), sum(pass_compile_s)
     later = sum(pass_s[1:])
     cfg = state.config
