@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 from dynamics.runtime import configure
 
@@ -140,22 +139,15 @@ def bench_oracles(results, n):
             lambda i: pin.computeRNEADerivatives(model, data, q[i], qd[i], qdd[i]),
         ),
     ):
-        t = time.perf_counter()
-        for i in range(n):
-            fn(i)
-        per = 1e6 * (time.perf_counter() - t) / n
+        per = 1e6 * timed(lambda fn=fn: [fn(i) for i in range(n)], repeat=0).first_s / n
         results.append(dict(what=name, batch=1, us_per_state=per, compile_s=0.0))
         print(f"{name:34s}: {per:8.3f} us/state (Python loop)")
     p = rtb.models.DH.Puma560()
-    t = time.perf_counter()
-    for i in range(min(n, 2000)):
-        p.rne(q[i], qd[i], qdd[i])
-    per = 1e6 * (time.perf_counter() - t) / min(n, 2000)
+    m = min(n, 2000)
+    per = 1e6 * timed(lambda: [p.rne(q[i], qd[i], qdd[i]) for i in range(m)], repeat=0).first_s / m
     results.append(dict(what="rtb rne single", batch=1, us_per_state=per, compile_s=0.0))
     print(f"{'rtb rne (single state)':34s}: {per:8.3f} us/state")
-    t = time.perf_counter()
-    p.rne(q, qd, qdd)
-    per = 1e6 * (time.perf_counter() - t) / n
+    per = 1e6 * timed(p.rne, q, qd, qdd, repeat=0).first_s / n
     results.append(dict(what="rtb rne trajectory", batch=n, us_per_state=per, compile_s=0.0))
     print(f"{'rtb rne (trajectory)':34s}: {per:8.3f} us/state")
 
