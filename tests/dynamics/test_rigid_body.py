@@ -263,6 +263,16 @@ def test_perturb_random_is_seeded_and_bounded(robot):
     assert not np.allclose(p3.m[1:], p1.m[1:])
 
 
+def test_perturb_with_a_traced_scale():
+    robot = dynamics.puma560()
+    scales = jnp.array([0.9, 1.1, 1.3])
+    batch = jax.vmap(lambda s: dynamics.perturb(robot, scale=s))(scales)
+    for i, sc in enumerate([0.9, 1.1, 1.3]):
+        one = dynamics.perturb(robot, scale=sc)
+        for f in ("m", "I", "Jm", "B", "Tc"):
+            np.testing.assert_allclose(getattr(batch, f)[i], getattr(one, f), rtol=1e-15)
+
+
 def test_perturb_rejects_bad_arguments(robot):
     with pytest.raises(ValueError):
         dynamics.perturb(robot)

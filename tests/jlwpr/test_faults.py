@@ -257,16 +257,6 @@ def test_bad_arguments_are_rejected_with_the_reason(tmp_path, fault, act, match)
     assert not list(tmp_path.glob("*.npz")), "nothing may be written"
 
 
-def test_perturb_with_a_traced_scale():
-    robot = dynamics.puma560()
-    scales = jnp.array([0.9, 1.1, 1.3])
-    batch = jax.vmap(lambda s: dynamics.perturb(robot, scale=s))(scales)
-    for i, sc in enumerate([0.9, 1.1, 1.3]):
-        one = dynamics.perturb(robot, scale=sc)
-        for f in ("m", "I", "Jm", "B", "Tc"):
-            np.testing.assert_allclose(getattr(batch, f)[i], getattr(one, f), rtol=1e-15)
-
-
 # --- saving and loading ------------------------------------------------------------------------
 
 
