@@ -42,11 +42,15 @@ def resize(
     capacity: int | None = None,
     max_reg: int | None = None,
     active_size: int | None = None,
+    search_size: int | None = None,
 ) -> LWPRState:
     """The same model with larger arrays (any leading batch axes; no computation changes).
 
     New slots are empty and new PLS directions zero, as in a model that was created with these
-    sizes. Sizes only grow, up to the config's limits.
+    sizes. Sizes only grow, up to the config's limits. ``search_size`` sets the candidates per
+    output of the search for the active set (0: every step reads all slots; the result is the
+    same, only the cost differs). Switch it off for a ``vmap`` ped run: there both branches of
+    its refresh run at every step.
 
     Raises:
       ValueError: if a size shrinks or exceeds its limit.
@@ -58,7 +62,11 @@ def resize(
         old = getattr(cfg, name)
         if not old <= new[name] <= lim:
             raise ValueError(f"{name} can grow from {old} up to {lim}, got {new[name]}")
-    if cfg.search_size:
+    if search_size is not None:
+        if isinstance(search_size, bool) or not isinstance(search_size, int) or search_size < 0:
+            raise ValueError(f"search_size must be an integer >= 0, got {search_size!r}")
+        new["search_size"] = search_size and max(search_size, new["active_size"])
+    elif cfg.search_size:
         new["search_size"] = max(cfg.search_size, new["active_size"])
     ncfg = dataclasses.replace(cfg, **new)
     store = state.store

@@ -108,7 +108,11 @@ def _combine_rows(
 
 
 def slot_sums(
-    cfg: LWPRConfig, store: RFStore, x: jax.Array, cutoff: jax.Array
+    cfg: LWPRConfig,
+    store: RFStore,
+    x: jax.Array,
+    cutoff: jax.Array,
+    slots: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """One pass over all slots at x̂: per output (q_min, Σ w_k, Σ w_k ŷ_k), each (n_out,).
 
@@ -116,11 +120,18 @@ def slot_sums(
     the sums run over the trustworthy slots with w_k > cutoff, with each slot's cached linear
     model ŷ_k = a_k + b_kᵀ(x̂ − c_k) (``rf.lin``). The three are one variadic reduction, so that
     every read of the store happens in it: a caller that then writes the store in place (an RF
-    created at x̂) needs no copy of the old one.
+    created at x̂) needs no copy of the old one. With ``slots`` ((n_out, C) slot indices, -1:
+    none; the search's candidates) only those slots are read.
     """
     O, K, N = cfg.n_out, cfg.capacity, cfg.n_in
     F = fields(cfg)
+    if slots is not None:
+        K = slots.shape[1]
+        rows = (jnp.maximum(slots, 0) + (jnp.arange(O, dtype=jnp.int32) * cfg.capacity)[:, None])
+        store = jax.tree_util.tree_map(lambda a: a[rows.reshape(-1)], store)  # fillers repeat
     active = store.i[:, F.active.offset] != 0
+    if slots is not None:
+        active = active & (slots.reshape(-1) >= 0)
     trust = store.i[:, F.trustworthy.offset] != 0
     c, lin = store.c, store.lin
     if cfg.diag_only:

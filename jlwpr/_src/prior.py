@@ -31,6 +31,7 @@ from .update import update_impl
 
 Prior = Callable[[jax.Array], jax.Array]
 MODES = ("taylor", "residual")
+SEARCH_CUTOFF = 0.001  #: the least prediction cutoff at which the search's candidates suffice.
 JACOBIANS = {"jacfwd": jax.jacfwd, "jacrev": jax.jacrev}
 
 
@@ -76,9 +77,10 @@ def create_from_prior(
 def _create(state, x, xn, qmin, prior, jacobian, allow):
     """`create_from_prior` given each output's smallest distance ``qmin`` (n_out,) at x̂ = ``xn``.
 
-    w_max = w(q_min) (w is decreasing in q). Returns (state', new, b): the (n_out, K) mask of the
-    slots written and the new RFs' normalised intercepts b (n_out,), their prediction at x̂ (the
-    RF is centred there: its distance is 0 and its weight 1).
+    w_max = w(q_min) (w is decreasing in q). Returns (state', slot, written, b): each output's
+    new slot (n_out,), whether it was written, and the new RFs' normalised intercepts b, their
+    prediction at x̂ (the RF is centred there: its distance is 0 and its weight 1). The search
+    cache keeps following the store (the new slots join the candidates).
     """
     cfg, p = state.config, state.params
     ok = jnp.isfinite(qmin)
@@ -103,11 +105,21 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     active = state.rfs.active
     store, written, refused = create_prune.write_new(cfg, state.store, active, rfs, do)
     slot, _ = active_lib.first_free(active)
-    new = written[:, None] & (jnp.arange(cfg.capacity, dtype=jnp.int32)[None, :] == slot[:, None])
     state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
-                           search=search_lib.invalidate(state.search))
+                           search=search_lib.add_slots(state.search, slot, written)
+                           if cfg.uses_search else state.search)
     state = create_prune.count_rejected(state, do, written, refused)
-    return state, new, b
+    return state, slot, written, b
+
+
+def _searched(state: LWPRState, xn: jax.Array, ok: jax.Array, exact: Any, full: Any):
+    """``exact(cand)`` from the search's candidates at x̂ where they are exact (every RF that
+    can have w > min(0.001, 0.1 w_gen, w_prune) there), else ``full()`` over all slots; the
+    cache advances where ``ok``. Returns (state', out)."""
+    new, cand = search_lib.candidates(state.config, state.params, state.store, state.search, xn)
+    out = jax.lax.cond(new.valid, lambda _: exact(cand), lambda _: full(), None)
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state.search)
+    return state._replace(search=new), out
 
 
 def with_prior(
@@ -152,8 +164,13 @@ def with_prior(
     static = dict(prior=prior, mode=mode, jacobian=jacobian)
 
     def predict(state: LWPRState, x: Any, *, cutoff: Any = 0.0, conf: bool = False):
+        # the search's candidates hold every RF with w > 0.001 (and every one that decides a
+        # creation): a prediction may use them when its cutoff is known to be at least that
+        search = (state.config.uses_search and not grow.is_traced(cutoff)
+                  and float(cutoff) >= SEARCH_CUTOFF)
+
         def run(s):
-            return _predict(s, x, cutoff, conf=conf, **static)
+            return _predict(s, x, cutoff, conf=conf, search=search, **static)
 
         return run(state) if grow.is_traced(state, x, cutoff) else grow.run_growing(run, state)
 
@@ -176,10 +193,10 @@ def with_prior(
 
 # The prior, the mode and the Jacobian are static (one compilation per prior function); the
 # state, with its hyperparameters (κ among them), is traced.
-_STATIC = ("prior", "mode", "jacobian", "conf")
+_STATIC = ("prior", "mode", "jacobian", "conf", "search")
 
 
-def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf):
+def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf, search):
     x = as_input(state.config, x, state.params.w_gen.dtype)
     if prior is None or mode == "residual":
         y, cf, w_max = predict_one(state, x, cutoff, False, conf=conf)
@@ -192,15 +209,23 @@ def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf):
     if conf or not cfg.linear_cache:
         # one distance pass serves the creation check and the prediction
         q = store_distances(cfg, state.store, xn)
-        state, new, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian, allow)
+        state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian, allow)
+        new = written[:, None] & (jnp.arange(cfg.capacity)[None, :] == slot[:, None])
         q = jnp.where(new, jnp.zeros((), q.dtype), q)
         y, cf, w_max = predict_store(cfg, state.store, xn, cutoff, False, True, q)
         return state, Prediction(y * p.norm_out, cf * p.norm_out if conf else None, w_max)
-    # one pass over all slots' linear models serves the creation check and the prediction; a
-    # new RF adds weight 1 and its intercept to its output's sums (docs/algorithm.md §4, paper Fig. 1)
-    qmin, sw, swy = slot_sums(cfg, state.store, xn, cutoff)
-    state, new, b = _create(state, x, xn, qmin, prior, jacobian, allow)
-    made = jnp.any(new, axis=1)
+    # one pass over the slots' linear models (all, or the search's candidates: with cutoff
+    # ≥ 0.001 they hold every RF that contributes) serves the creation check and the
+    # prediction; a new RF adds weight 1 and its intercept to its output's sums
+    # (docs/algorithm.md §4, paper Fig. 1)
+    store = state.store
+    if search:
+        state, (qmin, sw, swy) = _searched(
+            state, xn, allow, lambda cand: slot_sums(cfg, store, xn, cutoff, cand.idx),
+            lambda: slot_sums(cfg, store, xn, cutoff))
+    else:
+        qmin, sw, swy = slot_sums(cfg, store, xn, cutoff)
+    state, _, made, b = _create(state, x, xn, qmin, prior, jacobian, allow)
     add = made & (cutoff < 1.0)
     sw = sw + add
     swy = swy + jnp.where(add, b, 0.0)
@@ -211,21 +236,31 @@ def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf):
 
 
 def _update_impl(state, x, y, valid=True, *, prior, mode, jacobian):
-    x, y = as_sample(state.config, x, y, state.params.w_gen.dtype)
+    cfg = state.config
+    x, y = as_sample(cfg, x, y, state.params.w_gen.dtype)
     if prior is None:
         return update_impl(state, x, y, valid=valid)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     if mode == "taylor":
-        # one distance pass serves the creation check and the update (both at x̂ when finite;
-        # a non-finite sample creates nothing and the update sees x̂ = 0)
+        # the creation check and the update both at x̂ when finite (a non-finite sample creates
+        # nothing and the update sees x̂ = 0); the creation is this mode's, so the reference's
+        # template rule never adds here
         xn = jnp.where(finite, x, 0.0) / state.params.norm_in
-        q = store_distances(state.config, state.store, xn)
-        state, new, _ = _create(state, x, x / state.params.norm_in, jnp.min(q, axis=1), prior,
-                                jacobian, allow=finite & valid)
+        ok = finite & valid
+        if cfg.uses_search:  # the candidates serve the check and then the update's active set
+            store = state.store
+            state, qmin = _searched(state, xn, ok, lambda cand: jnp.min(cand.q, axis=1),
+                                    lambda: jnp.min(store_distances(cfg, store, xn), axis=1))
+            state = _create(state, x, xn, qmin, prior, jacobian, allow=ok)[0]
+            return update_impl(state, x, y, add=False, valid=valid)
+        # one distance pass serves the creation check and the update
+        q = store_distances(cfg, state.store, xn)
+        state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian,
+                                          allow=ok)
+        new = written[:, None] & (jnp.arange(cfg.capacity)[None, :] == slot[:, None])
         q = jnp.where(new, jnp.zeros((), q.dtype), q)
-        # the creation above is this mode's: the reference's template rule never adds here
         return update_impl(state, x, y, q, add=False, valid=valid)
-    mean = _prior_value(prior, jnp.where(finite, x, 0.0), state.config.n_out)
+    mean = _prior_value(prior, jnp.where(finite, x, 0.0), cfg.n_out)
     state, yp = update_impl(state, x, y - mean, valid=valid)
     return state, yp + mean
 

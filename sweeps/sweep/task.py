@@ -134,6 +134,13 @@ class Metrics(NamedTuple):
     refused: jax.Array  #: (joints,) RFs refused for lack of capacity.
 
 
+def vmapped_model(settings, params: jlwpr.LWPRParams) -> jlwpr.LWPRState:
+    """The empty learner of one vmapped configuration: at its limits (a traced run cannot
+    grow) and without the active-set search (under ``vmap`` both branches of its refresh would
+    run at every step; the search changes no result)."""
+    return jlwpr.resize(jlwpr.at_limits(init_lwpr(settings, params=params)), search_size=0)
+
+
 def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
                  mode: str = "taylor") -> Callable[[jlwpr.LWPRParams], Metrics]:
     """The pure function of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
@@ -146,7 +153,7 @@ def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None 
                                                       mode=mode, plant=task.plant))
 
         def run_one(h: jlwpr.LWPRParams) -> Metrics:
-            lw = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
+            lw = vmapped_model(exp.settings, h)
             state = loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
             params = LoopParams(gains=exp.gains)
             curves = {}
@@ -164,7 +171,7 @@ def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None 
 
     def run_one(h: jlwpr.LWPRParams) -> Metrics:
         learner = jlwpr.with_prior(None, prior_fn, mode=mode)
-        state = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
+        state = vmapped_model(exp.settings, h)
 
         def sample(st, xy):
             st, pred = learner.predict(st, xy[0])

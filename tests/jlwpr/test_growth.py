@@ -1,7 +1,6 @@
 """Sizes that follow the live model: a run that grows equals a run allocated at its limits;
 the update's candidate search equals the pass over all slots."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -114,7 +113,7 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
 
 
 def _without_search(state):
-    return state._replace(config=dataclasses.replace(state.config, search_size=0))
+    return jlwpr.resize(state, search_size=0)
 
 
 @pytest.mark.parametrize("case", ["cross", "puma"])
@@ -141,6 +140,35 @@ def test_candidate_search_equals_the_pass_over_all_slots(case, stream4):
     assert a.config.uses_search and int(a.search.n_refresh) < len(X) // 2
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(a, b)
+
+
+def test_prior_learner_search_equals_the_pass_over_all_slots():
+    """The paper's learner (Taylor RFs from a prior, a cached linear model per RF): its
+    creation checks and updates found among the candidates, and its predictions at the
+    reference's cutoff 0.001 summed over them, equal the passes over all slots (float64)."""
+    import dynamics
+
+    robot = dynamics.puma560()
+    X, Y = dynamics.sum_of_sines_stream(robot, 1500, seed=2)
+    prior = dynamics.make_prior(dynamics.perturb(robot, scale=1.1), "full")
+    base = jlwpr.lwpr(18, 6, init_D=2.0, w_gen=0.2, kappa=10.0, norm_in=X.std(0),
+                      linear_cache=True)
+    learner = jlwpr.with_prior(base, prior)
+    s0 = jlwpr.resize(learner.init(), capacity=256)
+    a, ya = learner.fit(s0, X, Y, chunk=500)
+    b, yb = learner.fit(_without_search(s0), X, Y, chunk=500)
+    assert a.config.uses_search and 0 < int(a.search.n_refresh) < len(X) // 2
+    np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
+    np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(a, b)
+    trained = int(jlwpr.num_rfs(a).sum())
+    for x in X[::100] + 0.5 * X.std(0):  # queries off the data: some create RFs
+        a, pa = learner.predict(a, x, cutoff=0.001)
+        b, pb = learner.predict(b, x, cutoff=0.001)
+        np.testing.assert_allclose(np.asarray(pa.mean), np.asarray(pb.mean), rtol=1e-12,
+                                   atol=1e-12)
+    assert a.config.uses_search and int(jlwpr.num_rfs(a).sum()) > trained
     _assert_states_equal(a, b)
 
 

@@ -119,7 +119,7 @@ def test_sharded_over_two_host_devices_equals_unsharded(stream_sweep):
         "from sweeps import sweep as sw\n"
         "from sweeps.experiment import experiment\n"
         "from sweeps.settings import Settings\n"
-        "from tests.test_sweeps_grid import STREAM, CFGS\n"
+        "from tests.sweeps.test_grid import STREAM, CFGS\n"
         "exp = experiment(Settings(capacity=16, active_size=4))\n"
         "r = sw.run_sweep(exp, STREAM, CFGS, sys.argv[1], chunk=2, progress=False)\n"
         "print(json.dumps([row['slow_curve'] for row in r.rows]))\n"
