@@ -1,6 +1,6 @@
 """The PD gains per friction reading: ``python -m sweeps.calibrate --friction eq9``.
 
-Spec `experiment.md` section 5 [ours]: the gains (K_p = omega^2 diag M(q0), K_d = 2 zeta omega
+docs/experiment.md §5 [ours]: the gains (K_p = omega^2 diag M(q0), K_d = 2 zeta omega
 diag M(q0) of the model, `sweeps.control`), the same for every controller, are chosen so that CT
 with the default model (+10 % on inertia, armature and friction) tracks the slow asterisk with an
 average joint RMS error near the paper's 0.98 deg. This command repeats that choice for a friction

@@ -1,6 +1,6 @@
 """The vocabulary the command lines share (`sweeps.paper`, `sweeps.grid`, `sweeps.calibrate`).
 
-- ``--protocol smoke|quick|full``: the training times of spec `experiment.md` section 6
+- ``--protocol smoke|quick|full``: the training times of docs/experiment.md §6
   (`sweeps.protocol.PROTOCOLS`; quick by default);
 - ``--controllers full,gravity-residual``: LWPR controllers, each a prior kind of
   `dynamics.make_prior` with the suffix ``-residual`` for the residual mode (the paper's mode,

@@ -1,4 +1,4 @@
-"""The closed loop at 400 Hz as one `lax.scan` (spec `experiment.md` section 5).
+"""The closed loop at 400 Hz as one `lax.scan` (docs/experiment.md §5).
 
 Each control step k (period ``dt_control``):
 

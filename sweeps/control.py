@@ -1,4 +1,4 @@
-"""Controllers of the experiment (spec `experiment.md` section 5): feed-forward model + PD.
+"""Controllers of the experiment (docs/experiment.md §5): feed-forward model + PD.
 
     u = u_ff(q, qd, qdd_d) + K_p (q_d - q) + K_d (qd_d - qd)
 

@@ -1,4 +1,4 @@
-"""The experiment's fixed parts, built once from `Settings` (spec `experiment.md` sections 2-5).
+"""The experiment's fixed parts, built once from `Settings` (docs/experiment.md §2–§5).
 
 The true robot (the plant: RTB's Puma with the friction reading ``settings.friction``,
 `dynamics.with_friction`), the controller's model (`dynamics.perturb` by ``model_scale``, so the

@@ -210,7 +210,7 @@ def run_controller(exp, cfg, protocols, got: Collected, bar) -> None:
 
 def run_ct(stages: Stages, state0, name: str, protocols, got: Collected) -> float:
     """CT: one slow and one fast cycle, each from rest on its reference (no learning: its
-    cycles are alike; spec `experiment.md` section 6); returns the simulated time (s)."""
+    cycles are alike; docs/experiment.md §6); returns the simulated time (s)."""
     import jax.numpy as jnp
 
     exp = stages.exp

@@ -1,4 +1,4 @@
-"""The protocol of spec `experiment.md` section 6: stages, RMS per cycle, the table rows.
+"""The protocol of docs/experiment.md §6: stages, RMS per cycle, the table rows.
 
 A learner runs the slow asterisk for ``n_slow`` whole cycles, then (carrying the plant state and
 the LWPR model over) the fast one for ``n_fast`` cycles, learning throughout. The RMS joint error

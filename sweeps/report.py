@@ -276,7 +276,7 @@ def _ours(tables: dict, table: str, controller: str, traj: str, trained: bool) -
 
 
 def shape(tables: dict) -> dict[str, dict[str, Any]]:
-    """Whether each claim of the paper holds for our tables (spec `experiment.md` section 6).
+    """Whether each claim of the paper holds for our tables (docs/experiment.md §6).
 
     Args:
       tables: table name (``table1``, ``table2``) -> rows of `table_rows` (the ``tables`` of

@@ -1,4 +1,4 @@
-"""The asterisk task (spec `experiment.md` section 4): task-space path and numerical IK in JAX.
+"""The asterisk task (docs/experiment.md §4): task-space path and numerical IK in JAX.
 
 The end effector draws 8 straight rays out of a centre point and back, at k * 45 deg in the base
 y-z plane, orientation held fixed; every leg is a rest-to-rest minimum-jerk move

@@ -1,6 +1,6 @@
 """What every configuration of a sweep runs: the task, its recorded stream, ``run_one``.
 
-- ``loop``: the closed loop of the paper's protocol (spec `experiment.md` section 6,
+- ``loop``: the closed loop of the paper's protocol (docs/experiment.md §6,
   `sweeps.protocol`), the slow asterisk for ``n_slow`` cycles then the fast one for ``n_fast``
   cycles, learning throughout (or one stage alone, from a fresh learner). Error: RMS joint error
   per cycle (deg).
