@@ -146,6 +146,7 @@ def test_bad_arguments_raise():
         learner.predict(learner.init(), np.zeros(18))
 
 
+@pytest.mark.slow  # compile-heavy: the full prior's Jacobian vmapped over robots, and three single runs
 def test_vmap_over_perturbed_priors_equals_separate_runs(robot, norm_in):
     keys = jax.random.split(jax.random.key(0), 3)
     robots = jax.vmap(lambda k: dynamics.perturb(robot, key=k, spread=0.1))(keys)

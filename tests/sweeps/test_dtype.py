@@ -27,6 +27,7 @@ def test_dtype_is_validated_and_read_from_json(tmp_path):
     assert Settings.from_dict(s.to_dict()) == s
 
 
+@pytest.mark.slow  # compile-heavy: two closed loops with the full prior, float32 and float64
 def test_float32_learner_tracks_like_float64():
     """200 control steps of the slow asterisk with the full prior: the float32 learner keeps
     float32 leaves through the scan, and its torques and tracking error agree with the float64

@@ -134,6 +134,7 @@ def test_sharded_over_two_host_devices_equals_unsharded(stream_sweep):
         np.testing.assert_allclose(c, row["slow_curve"], rtol=1e-9)
 
 
+@pytest.mark.slow  # compile-heavy: the closed loop, swept and alone (the stream sweep's equality runs by default)
 def test_closed_loop_sweep_equals_configurations_run_alone(exp, tmp_path):
     task = sw.Task(kind="loop", stages=("slow",), n_cycles=(("slow", 2), ("fast", 1)), steps=60,
                    plant="native")
