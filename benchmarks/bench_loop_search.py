@@ -15,8 +15,9 @@ model with room for ``--capacity`` RFs per output, in three variants:
 - ``cutoff 0.001, search``: both use the candidates (the reference's cutoff: RFs with
   w ≤ 0.001 do not contribute).
 
-It prints and writes (``--out``) per variant the wall time per control step of each stage, the
-RMS joint error (deg) of every cycle, the RFs at the end and the search's refreshes; the first
+It prints and writes (``--out``) per variant the wall time per control step of each stage (of
+a second run from the same start, so without compilation), the RMS joint error (deg) of every
+cycle, the RFs at the end and the search's refreshes; the first
 two variants must give the same errors (the search is exact), the third shows what the cutoff
 changes. One XLA thread (``NPROC=1``), float64.
 """
@@ -77,17 +78,20 @@ def main(argv=None) -> int:
         lw = init_lwpr(settings, norm_in, norm_out)
         if not search:
             lw = jlwpr.resize(lw, search_size=0)
-        state = loop.init(slow.q[0], jnp.zeros(6), lw)
+        start = loop.init(slow.q[0], jnp.zeros(6), lw)
         row = dict(cutoff=cutoff, search=search)
-        for speed, n in (("slow", a.slow), ("fast", a.fast)):
-            tr = refs[speed]
-            ref = Reference(tr.q, tr.qd, tr.qdd)
-            t = time.perf_counter()
-            state, res = proto.run_stage(loop, model, params, state, ref, n, chunk=864)
-            wall = time.perf_counter() - t
-            steps = n * tr.q.shape[0]
-            row[speed] = dict(us_per_step=1e6 * wall / steps, wall_s=wall,
-                              rms_deg=np.asarray(res.rms).mean(axis=-1).tolist())
+        for run in range(2):  # the first run compiles every size the model grows through
+            state = start
+            for speed, n in (("slow", a.slow), ("fast", a.fast)):
+                tr = refs[speed]
+                ref = Reference(tr.q, tr.qd, tr.qdd)
+                t = time.perf_counter()
+                state, res = proto.run_stage(loop, model, params, state, ref, n, chunk=864)
+                wall = time.perf_counter() - t
+                steps = n * tr.q.shape[0]
+                key = speed if run else f"{speed}_first_run"
+                row[key] = dict(us_per_step=1e6 * wall / steps, wall_s=wall,
+                                rms_deg=np.asarray(res.rms).mean(axis=-1).tolist())
         lw = state.lwpr
         row.update(rfs=np.asarray(jlwpr.num_rfs(lw)).tolist(),
                    refused=np.asarray(lw.n_refused).tolist(),
