@@ -25,9 +25,9 @@ changes. One XLA thread (``NPROC=1``), float64.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
-import time
 
 from dynamics.runtime import configure
 
@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 import dynamics  # noqa: E402
 import jlwpr  # noqa: E402
-from benchmarks.timing import machine  # noqa: E402
+from benchmarks.timing import machine, timed  # noqa: E402
 from sweeps import protocol as proto  # noqa: E402
 from sweeps.closed_loop import DT_CONTROL, LoopConfig, LoopParams, Reference, make_closed_loop  # noqa: E402,E501
 from sweeps.control import default_gains  # noqa: E402
@@ -85,12 +85,13 @@ def main(argv=None) -> int:
             for speed, n in (("slow", a.slow), ("fast", a.fast)):
                 tr = refs[speed]
                 ref = Reference(tr.q, tr.qd, tr.qdd)
-                t = time.perf_counter()
-                state, res = proto.run_stage(loop, model, params, state, ref, n, chunk=864)
-                wall = time.perf_counter() - t
+                stage = functools.partial(proto.run_stage, chunk=864)
+                timing = timed(stage, loop, model, params, state, ref, n, repeat=0)  # one call
+                (state, res), wall = timing.result, timing.first_s
                 steps = n * tr.q.shape[0]
                 key = speed if run else f"{speed}_first_run"
                 row[key] = dict(us_per_step=1e6 * wall / steps, wall_s=wall,
+                                compile_s=timing.compile_s,
                                 rms_deg=np.asarray(res.rms).mean(axis=-1).tolist())
         lw = state.lwpr
         row.update(rfs=np.asarray(jlwpr.num_rfs(lw)).tolist(),
