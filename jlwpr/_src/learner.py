@@ -56,12 +56,12 @@ def lwpr(n_in: int, n_out: int = 1, **options: Any) -> Learner:
       The learner; ``learner.init()`` is ``jlwpr.init(n_in, n_out, **options)``, and
       ``update``, ``fit`` are `jlwpr.update`, `jlwpr.fit`.
     """
-    init(n_in, n_out, **options)  # validate now
+    empty = init(n_in, n_out, **options)  # validated now; states are immutable, so reused
     switches = {k: v for k, v in options.items() if k not in DEFAULTS}
 
     def init_fn(params: LWPRParams | None = None) -> LWPRState:
         if params is None:
-            return init(n_in, n_out, **options)
+            return empty
         return init(n_in, n_out, params=params, **switches)
 
     def predict_fn(state: LWPRState, x: Any, **kw: Any) -> tuple[LWPRState, Prediction]:

@@ -112,6 +112,13 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     return state, slot, written, b
 
 
+def _at_new(q: jax.Array, slot: jax.Array, written: jax.Array) -> jax.Array:
+    """The (n_out, K) distances ``q`` with the slots just written at x̂ at 0 (the new RFs are
+    centred there)."""
+    new = written[:, None] & (jnp.arange(q.shape[1])[None, :] == slot[:, None])
+    return jnp.where(new, jnp.zeros((), q.dtype), q)
+
+
 def _searched(state: LWPRState, xn: jax.Array, ok: jax.Array, exact: Any, full: Any):
     """``exact(cand)`` from the search's candidates at x̂ where they are exact (every RF that
     can have w > min(0.001, 0.1 w_gen, w_prune) there), else ``full()`` over all slots; the
@@ -210,8 +217,7 @@ def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf, search):
         # one distance pass serves the creation check and the prediction
         q = store_distances(cfg, state.store, xn)
         state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian, allow)
-        new = written[:, None] & (jnp.arange(cfg.capacity)[None, :] == slot[:, None])
-        q = jnp.where(new, jnp.zeros((), q.dtype), q)
+        q = _at_new(q, slot, written)
         y, cf, w_max = predict_store(cfg, state.store, xn, cutoff, False, True, q)
         return state, Prediction(y * p.norm_out, cf * p.norm_out if conf else None, w_max)
     # one pass over the slots' linear models (all, or the search's candidates: with cutoff
@@ -257,8 +263,7 @@ def _update_impl(state, x, y, valid=True, *, prior, mode, jacobian):
         q = store_distances(cfg, state.store, xn)
         state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian,
                                           allow=ok)
-        new = written[:, None] & (jnp.arange(cfg.capacity)[None, :] == slot[:, None])
-        q = jnp.where(new, jnp.zeros((), q.dtype), q)
+        q = _at_new(q, slot, written)
         return update_impl(state, x, y, q, add=False, valid=valid)
     mean = _prior_value(prior, jnp.where(finite, x, 0.0), cfg.n_out)
     state, yp = update_impl(state, x, y - mean, valid=valid)
