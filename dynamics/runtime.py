@@ -40,12 +40,20 @@ def recommended_cpu_flags(small_loop_bytes: int | None = SMALL_LOOP_BYTES) -> tu
     )
 
 
+def compilation_cache_dir() -> str:
+    """Where the command lines keep compiled programs: ``$JAX_COMPILATION_CACHE_DIR`` (JAX's own
+    variable) if set, else ``~/.cache/jlwpr/jax``."""
+    return os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "jlwpr", "jax")
+
+
 def configure(
     *,
     x64: bool = True,
     cpu_flags: bool = True,
     small_loop_bytes: int | None = SMALL_LOOP_BYTES,
     threads: int | None = None,
+    compilation_cache: str | None = None,
 ) -> None:
     """Enable float64 and the recommended XLA CPU flags (`recommended_cpu_flags`) for this process.
 
@@ -57,6 +65,12 @@ def configure(
     closed loop, whose kernels are too small to split: on 2 cores the paper's loop with the full
     prior ran 227 us per step with one thread and 387 us with two, where XLA splits the
     all-slot passes over both cores and waits for the second.
+
+    ``compilation_cache`` (a folder, e.g. `compilation_cache_dir()`) turns on JAX's persistent
+    compilation cache: a program that compiled for more than a second is written there and read
+    back by the next process that compiles it (the closed loops of ``python -m sweeps.paper``
+    take most of a quick run to compile). An empty string or ``JLWPR_NO_COMPILATION_CACHE=1``
+    in the environment leaves it off.
     """
     if threads is not None:
         if threads < 1:
@@ -65,10 +79,13 @@ def configure(
     if cpu_flags:
         flags = recommended_cpu_flags(small_loop_bytes)
         os.environ["XLA_FLAGS"] = with_cpu_flags(os.environ.get("XLA_FLAGS", ""), flags)
-    if x64:
+    if x64 or compilation_cache:
         import jax
 
+    if x64:
         jax.config.update("jax_enable_x64", True)
+    if compilation_cache and not os.environ.get("JLWPR_NO_COMPILATION_CACHE"):
+        jax.config.update("jax_compilation_cache_dir", compilation_cache)
 
 
 def with_cpu_flags(xla_flags: str, flags: tuple[str, ...] | None = None) -> str:

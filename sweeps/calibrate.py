@@ -114,10 +114,10 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     """0 on success, 2 on bad input."""
     args = parse_args(argv)
-    from dynamics.runtime import configure
+    from dynamics.runtime import compilation_cache_dir, configure
     from sweeps.settings import InputError
 
-    configure(threads=1)
+    configure(threads=1, compilation_cache=compilation_cache_dir())
     t0 = time.time()
     try:
         settings = cli.settings(args)

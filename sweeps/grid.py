@@ -178,10 +178,10 @@ def run(args) -> dict | None:
     """
     import contextlib
 
-    from dynamics.runtime import configure, host_devices
+    from dynamics.runtime import compilation_cache_dir, configure, host_devices
 
     host_devices(args.cpu_devices)
-    configure()
+    configure(compilation_cache=compilation_cache_dir())
     import jax
 
     if args.distributed:

@@ -12,6 +12,8 @@ each claim of the paper whether it holds, ours and the paper's numbers, `sweeps.
 Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
 after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
 to Table 2's slow stage and its fast stage (the same numbers as two separate runs, less work).
+The controllers run side by side, one per thread (``--jobs``, default the CPU count): each closed
+loop is a jitted computation on one XLA thread, so on C cores C of them run at once.
 
 Every input is validated and ``--out`` created before any work (bad input: exit status 2); the
 tables and ``summary.json`` are rewritten after every controller; a controller whose RMS error
@@ -22,10 +24,12 @@ status is 1.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import os
 import platform
 import sys
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -43,6 +47,8 @@ def parse_args(argv=None):
     cli.add_plant_and_friction(p)
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="controllers run at once, one per thread (default: the CPU count)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -73,8 +79,12 @@ def prepare(args):
     Raises:
       InputError: on a bad setting, controller name or results folder.
     """
+    from sweeps.settings import InputError
+
     settings = cli.settings(args)
     cli.controller_names(args.controllers)
+    if args.jobs is not None and args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
     check_out(args.out)
     return settings
 
@@ -123,6 +133,14 @@ class Collected:
     timing: dict = dataclasses.field(default_factory=dict)  #: controller -> times (s).
     room: dict = dataclasses.field(default_factory=dict)  #: learner -> refused RFs, capacity.
 
+    def merge(self, other: Collected, order) -> None:
+        """Add one controller's results; each table's controllers stay in ``order``."""
+        for t, r in other.results.items():
+            merged = {**self.results[t], **r}
+            self.results[t] = {k: merged[k] for k in order if k in merged}
+        for name in ("rfs", "t_switch", "qlogs", "timing", "room"):
+            getattr(self, name).update(getattr(other, name))
+
 
 class Stages(NamedTuple):
     """One controller's closed loop and what its stages share (`sweeps.protocol.run_stage`)."""
@@ -132,13 +150,15 @@ class Stages(NamedTuple):
     params: Any
     chunk: int  #: control steps per jitted call: one fast cycle, a fifth of a slow one.
     bar: Any
+    name: str  #: the controller's, for the progress bar.
+    stop: Any = None  #: a `threading.Event`: set, the stage stops before its next chunk.
 
     def run(self, state, stage: str, n_cycles: int, **kw):
         from sweeps import protocol as proto
 
         return proto.run_stage(self.loop, self.exp.model, self.params, state,
                                self.exp.refs[stage], n_cycles, chunk=self.chunk,
-                               progress=self.bar, **kw)
+                               progress=self.bar, label=self.name, stop=self.stop, **kw)
 
 
 def run(args) -> dict:
@@ -151,9 +171,10 @@ def run(args) -> dict:
     Raises:
       InputError: on bad input, before any work.
     """
-    from dynamics.runtime import configure
+    from dynamics.runtime import compilation_cache_dir, configure
 
-    configure(threads=1)  # single closed loops: one intra-op thread (unless NPROC is set)
+    # single closed loops: one intra-op thread (unless NPROC is set); compiled loops kept on disk
+    configure(threads=1, compilation_cache=compilation_cache_dir())
     t_start = time.time()
     settings = prepare(args)
     from tqdm.auto import tqdm
@@ -165,18 +186,38 @@ def run(args) -> dict:
     protocols = PROTOCOLS[args.protocol]
     cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
     got = Collected(results={p.name: {} for p in protocols})
+    n_jobs = jobs(args.jobs, len(cfgs))
     bar = tqdm(total=total_cycles(cfgs, protocols), unit="cycle", disable=args.no_progress,
-               file=sys.stdout)
-    for cfg in cfgs:
-        bar.set_description(cfg.name)
-        run_controller(exp, cfg, protocols, got, bar)
-        write_outputs(args.out, protocols, got.results,
-                      summary_of(args, exp, cfgs, protocols, got, t_start, complete=False))
+               file=sys.stdout, desc=f"{len(cfgs)} controllers, {n_jobs} at a time")
+    order = [c.name for c in cfgs]
+    lock, stop = threading.Lock(), threading.Event()
+
+    def one(cfg) -> None:
+        done = run_controller(exp, cfg, protocols, bar, stop)
+        with lock:
+            got.merge(done, order)
+            write_outputs(args.out, protocols, got.results,
+                          summary_of(args, exp, cfgs, protocols, got, t_start, complete=False))
+
+    with concurrent.futures.ThreadPoolExecutor(n_jobs) as pool:
+        try:
+            for f in [pool.submit(one, c) for c in cfgs]:
+                f.result()
+        except BaseException:
+            stop.set()  # the other controllers stop at their next chunk
+            raise
     bar.close()
     if not args.no_figures:
         write_figures(args.out, exp, protocols, got)
     final = summary_of(args, exp, cfgs, protocols, got, t_start, complete=True)
     return dict(final, markdown=write_outputs(args.out, protocols, got.results, final))
+
+
+def jobs(requested: int | None, n_controllers: int) -> int:
+    """Controllers run at once: ``requested``, or the CPU count, at most ``n_controllers``.
+    Each runs in its own thread with one XLA intra-op thread (`dynamics.runtime.configure`),
+    so on C cores C closed loops run side by side."""
+    return max(1, min(requested or os.cpu_count() or 1, n_controllers))
 
 
 def total_cycles(cfgs, protocols) -> int:
@@ -186,8 +227,8 @@ def total_cycles(cfgs, protocols) -> int:
     return 2 + sum(max(s1, s2) + f1 + f2 for c in cfgs if c.controller == "lwpr")
 
 
-def run_controller(exp, cfg, protocols, got: Collected, bar) -> None:
-    """Compile and run one controller (`run_ct` or `run_learner`); its results into ``got``."""
+def run_controller(exp, cfg, protocols, bar, stop=None) -> Collected:
+    """Compile and run one controller (`run_ct` or `run_learner`); returns its results."""
     import jax.numpy as jnp
 
     from sweeps.closed_loop import Reference, make_closed_loop
@@ -196,16 +237,19 @@ def run_controller(exp, cfg, protocols, got: Collected, bar) -> None:
     loop = make_closed_loop(exp.robot, cfg)
     lw = init_lwpr(exp.settings, exp.norm_in, exp.norm_out) if cfg.controller == "lwpr" else None
     state0 = loop.init(exp.traj["slow"].q[0], jnp.zeros(exp.robot.n), lw)
-    stages = Stages(loop, exp, exp.loop_params(), exp.traj["fast"].q.shape[0], bar)
+    stages = Stages(loop, exp, exp.loop_params(), exp.traj["fast"].q.shape[0], bar, cfg.name,
+                    stop)
     t0 = time.time()
     first = Reference(*(a[: stages.chunk] for a in exp.refs["slow"]))
     loop.run.lower(exp.model, stages.params, state0, first).compile()
     t_compile = time.time() - t0
     t0 = time.time()
+    got = Collected(results={p.name: {} for p in protocols})
     sim = (run_ct if cfg.controller == "ct" else run_learner)(stages, state0, cfg.name,
                                                               protocols, got)
     wall = time.time() - t0
     got.timing[cfg.name] = dict(compile_s=t_compile, run_s=wall, sim_s=sim, realtime=sim / wall)
+    return got
 
 
 def run_ct(stages: Stages, state0, name: str, protocols, got: Collected) -> float:

@@ -119,11 +119,15 @@ def run_stage(
     rf_every: int = RF_EVERY,
     chunk: int | None = None,
     progress=None,
+    label: str | None = None,
+    stop=None,
 ) -> tuple[LoopState, StageResult]:
     """Run ``n_cycles`` cycles of ``ref``, keeping the joint logs of the cycles in ``keep``.
 
     Each cycle is run as jitted scans over ``chunk`` control steps (default: the whole cycle),
-    between which the learner grows (`_run_chunk`);
+    between which the learner grows (`_run_chunk`); ``progress`` (a tqdm bar) advances by one per
+    cycle, its postfix naming ``label`` (the controller), the cycle's RMS error and the RFs;
+    a set ``stop`` (a `threading.Event`) raises `KeyboardInterrupt` before the next chunk;
     a common chunk length for the slow and the fast reference (864 steps = one fast cycle = a
     fifth of a slow one) compiles the loop once for both.
     """
@@ -136,6 +140,8 @@ def run_stage(
     for c in range(n_cycles):
         logs = []
         for piece in pieces:
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
             state, log = _run_chunk(loop, model, params, state, piece)
             logs.append((np.asarray(log.q), np.asarray(log.n_rfs)))
         q = np.concatenate([a for a, _ in logs])
@@ -146,7 +152,8 @@ def run_stage(
             qs[c] = q
         if progress is not None:
             progress.update(1)
-            progress.set_postfix(rms=f"{rms[-1].mean():.3f}", rfs=int(rfs[-1][-1].sum()))
+            progress.set_postfix({**({"run": label} if label else {}),
+                                  "rms": f"{rms[-1].mean():.3f}", "rfs": int(rfs[-1][-1].sum())})
     return state, StageResult(np.stack(rms), np.concatenate(rfs), qs)
 
 

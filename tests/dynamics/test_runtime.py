@@ -1,12 +1,20 @@
 """`dynamics.runtime`: the recommended XLA flags, added without overriding the user's, change
-the speed and not the results; ``threads`` sizes XLA's intra-op thread pool."""
+the speed and not the results; ``threads`` sizes XLA's intra-op thread pool; the command lines'
+persistent compilation cache."""
 
 import json
+import os
 
 import numpy as np
 import pytest
 
-from dynamics.runtime import SMALL_LOOP_BYTES, configure, recommended_cpu_flags, with_cpu_flags
+from dynamics.runtime import (
+    SMALL_LOOP_BYTES,
+    compilation_cache_dir,
+    configure,
+    recommended_cpu_flags,
+    with_cpu_flags,
+)
 from tests.subprocess_run import run_python
 
 EXTRA = "--xla_backend_extra_options"
@@ -79,3 +87,30 @@ def test_threads_size_the_intra_op_pool_unless_the_user_did():
     assert run("3", 1)[0] == "3"
     with pytest.raises(ValueError, match="threads"):
         configure(threads=0)
+
+
+CACHE = (
+    "import os, sys\n"
+    "from dynamics.runtime import configure\n"
+    "configure(compilation_cache=sys.argv[1])\n"
+    "import jax, jax.numpy as jnp\n"
+    "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+    "jax.jit(lambda x: jnp.sin(x) * 3.0 + x)(jnp.ones(7)).block_until_ready()\n"
+    "print('done')\n"
+)
+
+
+@pytest.mark.integration
+def test_compilation_cache_keeps_programs_unless_switched_off(tmp_path, monkeypatch):
+    """A process configured with a cache folder writes its compiled programs there; with
+    ``JLWPR_NO_COMPILATION_CACHE`` it writes nothing; the default folder follows JAX's variable."""
+    on, off = tmp_path / "on", tmp_path / "off"
+    run_python(CACHE, str(on))
+    assert any(on.iterdir())
+    monkeypatch.setenv("JLWPR_NO_COMPILATION_CACHE", "1")
+    run_python(CACHE, str(off))
+    assert not off.exists() or not any(off.iterdir())
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(on))
+    assert compilation_cache_dir() == str(on)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    assert compilation_cache_dir().endswith(os.path.join(".cache", "jlwpr", "jax"))

@@ -109,17 +109,19 @@ def test_commands_refuse_bad_settings_before_any_work(tmp_path, capsys, no_work,
 # ----------------------------------------------------------------------------- paper: folder
 
 
-@pytest.mark.parametrize("case", ["under a file", "controller"])
+@pytest.mark.parametrize("case", ["under a file", "controller", "jobs"])
 def test_paper_refuses_bad_output_or_controller_before_any_work(tmp_path, capsys, no_work, case):
     (tmp_path / "file").write_text("x")
-    out, ctrl = str(tmp_path / "file" / "res"), "full"
-    if case == "controller":
-        out, ctrl = str(tmp_path / "res"), "full,ful-residual"
-    rc = paper.main(["--protocol", "smoke", "--out", out, "--controllers", ctrl,
+    out, ctrl, jobs = str(tmp_path / "file" / "res"), "full", "1"
+    if case != "under a file":
+        out = str(tmp_path / "res")
+        ctrl, jobs = ("full,ful-residual", "1") if case == "controller" else ("full", "0")
+    rc = paper.main(["--protocol", "smoke", "--out", out, "--controllers", ctrl, "--jobs", jobs,
                      "--no-progress"])
     err = capsys.readouterr().err
     words = {"under a file": f"cannot write the results folder {out}",
-             "controller": "unknown controller 'ful-residual'"}[case]
+             "controller": "unknown controller 'ful-residual'",
+             "jobs": "--jobs must be >= 1, got 0"}[case]
     assert rc == 2 and words in err
     assert (tmp_path / "file").read_text() == "x" and not (tmp_path / "res").exists()
 
@@ -190,7 +192,8 @@ def test_diverged_controller_is_flagged_everywhere(tmp_path, capsys, full, ct, e
 @pytest.mark.slow
 def test_paper_run_flags_divergence_and_keeps_finished_controllers(tmp_path, monkeypatch):
     """omega = 500 rad/s makes CT diverge at 400 Hz; an interruption during the next controller
-    keeps CT's tables and summary (complete: false); run to the end, the exit status is 1."""
+    keeps CT's tables and summary (complete: false); run to the end, the exit status is 1.
+    One controller at a time (``--jobs 1``), so that the third stage is the learner's."""
     path, out = _write(tmp_path, {"omega": 500.0}), tmp_path / "res"
     calls, run_stage = [], proto.run_stage
 
@@ -205,7 +208,7 @@ def test_paper_run_flags_divergence_and_keeps_finished_controllers(tmp_path, mon
     monkeypatch.setattr(dynamics.runtime, "configure", lambda **k: None)
     monkeypatch.setattr(proto, "run_stage", interrupt_third)
     argv = ["--protocol", "smoke", "--plant", "native", "--controllers", "none", "--config", path,
-            "--out", str(out), "--no-figures", "--no-progress"]
+            "--out", str(out), "--no-figures", "--no-progress", "--jobs", "1"]
     assert paper.main(argv) == 130
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is False and s["done"] == ["ct"] and "ct" in s["diverged"]

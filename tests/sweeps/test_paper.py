@@ -41,6 +41,20 @@ def test_tables_have_the_paper_format(tmp_path):
         assert (tmp_path / f"table1.{ext}").exists()
 
 
+def test_controllers_run_side_by_side_and_tables_keep_their_order():
+    from sweeps import paper
+
+    assert paper.jobs(None, 1) == 1 and paper.jobs(3, 5) == 3 and paper.jobs(8, 5) == 5
+    assert paper.jobs(None, 99) == max(1, os.cpu_count() or 1)
+    order = ["ct", "lwpr-full", "lwpr-none"]
+    got = paper.Collected(results={"table1": {}})
+    for name in ("lwpr-none", "ct", "lwpr-full"):  # finishing in another order than started
+        done = paper.Collected(results={"table1": {name: {"slow": name}}},
+                               timing={name: {"run_s": 1.0}})
+        got.merge(done, order)
+    assert list(got.results["table1"]) == order and set(got.timing) == set(order)
+
+
 def _run_cli(args, tmp_path):
     env = dict(os.environ, PYTHONPATH=ROOT)
     out = tmp_path / "res"
