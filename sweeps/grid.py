@@ -13,7 +13,7 @@ sensitivity plot. Details: `sweeps.sweep`.
 Example (27 configurations, slow stage of the quick protocol, native plant)::
 
     python -m sweeps.grid --stage slow --plant native \\
-        --w-gen 0.05,0.1,0.2 --init-D 0.5:12.5:0.125,2:50:0.5,8:200:2 --init-alpha 1,10,100
+        --w-gen 0.025,0.05,0.1 --init-D 2:50:0.5,8:200:2,32:800:8 --init-alpha 1,10,100
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from sweeps import cli
 from sweeps.cli import floats as _floats
 
 DEFAULT_GRID = dict(
-    w_gen="0.05,0.1,0.2",
-    init_D="0.5:12.5:0.125,2:50:0.5,8:200:2",  # the default (2:50:0.5) x 1/4, 1, 4
+    w_gen="0.025,0.05,0.1",  # the default (0.05) x 1/2, 1, 2
+    init_D="2:50:0.5,8:200:2,32:800:8",  # the default (8:200:2) x 1/4, 1, 4
     init_alpha="1,10,100",
 )
 
@@ -91,7 +91,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m sweeps.grid", description=__doc__.split("\n")[0])
     p.add_argument("--task", choices=("loop", "stream"), default="loop",
                    help="closed loop (default) or the learner alone on a recorded CT stream")
-    cli.add_protocol(p, "cycle counts of Table 1's protocol (quick: 3 slow + 5 fast cycles)")
+    cli.add_protocol(p, "cycle counts of Table 1's protocol (quick: 3 slow + 3 fast cycles)")
     p.add_argument("--stage", choices=("both", "slow", "fast"), default="both")
     p.add_argument("--controllers", type=_controllers, default=[("full", "taylor")],
                    help="comma-separated LWPR controllers, each swept: prior kinds (full, rbd, "

@@ -12,13 +12,15 @@ the peak-to-peak range of q, the peak |qd| and the peak |qdd| of the slow asteri
 (``norm_out``), so init_D is in units of those ranges (the reference default 25 I in raw units is
 far too narrow for 18-D). Diagonal metric (``diag_only``), the reference's metric learning rule.
 
-init_D = (2, 50, 0.5) per block (q, qd, qdd): narrow in qd because the RTB Puma's Coulomb
+init_D = (8, 200, 2) per block (q, qd, qdd) and w_gen = 0.05: the best of a search over the
+quick protocol with room (docs/paper_notes.md, "Results with room"; score 0.82 deg against 1.03
+for the former (2, 50, 0.5) and w_gen 0.1). Narrow RFs, narrowest in qd: the RTB Puma's Coulomb
 friction is a step of up to 2 x 25 N m (joint 1) at qd = 0 that a local linear model cannot
-follow; an RF that straddles a velocity reversal predicts the wrong friction sign. Measured on the
-quick protocol (full prior, Taylor mode): D = 0.5 everywhere gave 3.7 deg on the first slow
-cycle, (2, 20, 0.05) 2.4 deg, (2, 50, 0.1) 2.0 deg, (2, 50, 0.5) 1.5 deg. The LWPR cost per step
-grows linearly with the capacity (every slot's activation and a top-k per predict/update), so
-the capacity (400 per output) is a compromise between speed and room for the fast trajectory.
+follow, and an RF that straddles a velocity reversal predicts the wrong friction sign; with
+them the paper's learner beats CT on the slow asterisk (0.74 against 1.05 deg after 21.6 s).
+They make many RFs (about 2,300 per output on the quick protocol), so the capacity is a
+ceiling (8,192 per output) that a closed loop grows to as it needs (from `LOOP_CAPACITY`); a
+vmapped sweep, which cannot grow, allocates it.
 """
 
 from __future__ import annotations
@@ -53,9 +55,9 @@ LEARNER_DTYPES = ("float64", "float32")
 LWPR_DEFAULTS: dict[str, Any] = dict(
     # normalised units, per block (q, qd, qdd): an RF spans about 2 / sqrt(D) task ranges; narrow
     # in qd so that an RF rarely straddles a velocity reversal (the Coulomb step)
-    init_D=(2.0, 50.0, 0.5),
+    init_D=(8.0, 200.0, 2.0),
     init_alpha=10.0,
-    w_gen=0.1,
+    w_gen=0.05,
     w_prune=0.95,
 )  # every other hyperparameter keeps the reference's default (jlwpr.make_params)
 
@@ -71,7 +73,8 @@ class Settings:
         omega, ``Settings.from_dict({**d, "friction": ...})`` takes the new default).
       kappa: pseudo-count of the prior's Taylor model in a new RF, the learner's hyperparameter
         (`jlwpr.LWPRParams`, `lwpr_params`).
-      capacity: RF slots per output.
+      capacity: RF slots per output at most (a ceiling: a closed loop grows to it as its
+        learner needs, a vmapped sweep allocates it).
       active_size: RFs visited per update/prediction (top-k of the activations).
       max_reg: PLS directions per RF.
       lwpr: LWPR hyperparameters by the reference's names (`jlwpr.init`), without norm_in/out.
@@ -88,7 +91,7 @@ class Settings:
     omega: float | None = None
     zeta: float = 1.0
     kappa: float = 1.0
-    capacity: int = 400
+    capacity: int = 8192
     active_size: int = 8
     max_reg: int = 2
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))

@@ -38,7 +38,7 @@ BAD_SETTINGS = [
     ({"capacity": "400"}, "capacity must be a whole number, got '400' (a str)"),
     ({"capacity": 400.5}, "capacity must be a whole number"),
     ({"capacity": 1}, "capacity must be >= 2"),
-    ({"active_size": 500}, "active_size (500) must be <= capacity (400)"),
+    ({"capacity": 400, "active_size": 500}, "active_size (500) must be <= capacity (400)"),
     ({"max_reg": 19}, "max_reg must be <= 18"),
     ({"dtype": "float16"}, "dtype must be one of"),
     ({"omga": 5.0}, "unknown setting(s) ['omga']"),
