@@ -12,8 +12,9 @@ each claim of the paper whether it holds, ours and the paper's numbers, `sweeps.
 Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
 after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
 to Table 2's slow stage and its fast stage (the same numbers as two separate runs, less work).
-The controllers run side by side, one per thread (``--jobs``, default the CPU count): each closed
-loop is a jitted computation on one XLA thread, so on C cores C of them run at once.
+The controllers run side by side, one per thread and host device (``--jobs``, default the CPU
+count; `jobs`): each closed loop is a jitted computation on one XLA thread, so on C cores C of
+them run at once.
 
 Every input is validated and ``--out`` created before any work (bad input: exit status 2); the
 tables and ``summary.json`` are rewritten after every controller; a controller whose RMS error
@@ -28,6 +29,7 @@ import concurrent.futures
 import dataclasses
 import os
 import platform
+import queue
 import sys
 import threading
 import time
@@ -171,12 +173,15 @@ def run(args) -> dict:
     Raises:
       InputError: on bad input, before any work.
     """
-    from dynamics.runtime import compilation_cache_dir, configure
+    from dynamics import runtime
 
+    n_jobs = jobs(args.jobs, 1 + len(cli.controller_names(args.controllers)))
+    runtime.host_devices(n_jobs)  # one CPU device per controller running at once
     # single closed loops: one intra-op thread (unless NPROC is set); compiled loops kept on disk
-    configure(threads=1, compilation_cache=compilation_cache_dir())
+    runtime.configure(threads=1, compilation_cache=runtime.compilation_cache_dir())
     t_start = time.time()
     settings = prepare(args)
+    import jax
     from tqdm.auto import tqdm
 
     from sweeps.experiment import experiment
@@ -186,14 +191,22 @@ def run(args) -> dict:
     protocols = PROTOCOLS[args.protocol]
     cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
     got = Collected(results={p.name: {} for p in protocols})
-    n_jobs = jobs(args.jobs, len(cfgs))
     bar = tqdm(total=total_cycles(cfgs, protocols), unit="cycle", disable=args.no_progress,
                file=sys.stdout, desc=f"{len(cfgs)} controllers, {n_jobs} at a time")
     order = [c.name for c in cfgs]
     lock, stop = threading.Lock(), threading.Event()
+    free = queue.SimpleQueue()  # a controller runs on a device no other running one holds
+    devices = jax.devices()
+    for i in range(n_jobs):
+        free.put(devices[i % len(devices)])
 
     def one(cfg) -> None:
-        done = run_controller(exp, cfg, protocols, bar, stop)
+        device = free.get()
+        try:
+            with jax.default_device(device):
+                done = run_controller(exp, cfg, protocols, bar, stop)
+        finally:
+            free.put(device)
         with lock:
             got.merge(done, order)
             write_outputs(args.out, protocols, got.results,
@@ -215,8 +228,12 @@ def run(args) -> dict:
 
 def jobs(requested: int | None, n_controllers: int) -> int:
     """Controllers run at once: ``requested``, or the CPU count, at most ``n_controllers``.
-    Each runs in its own thread with one XLA intra-op thread (`dynamics.runtime.configure`),
-    so on C cores C closed loops run side by side."""
+
+    Each runs in its own thread, on its own device, with one XLA intra-op thread
+    (`dynamics.runtime.configure`): on a CPU `run` splits the backend into that many host
+    devices (`dynamics.runtime.host_devices`), since XLA runs the computations of one CPU
+    device one at a time (two threads on one device took as long as one after the other), so
+    on C cores C closed loops run side by side."""
     return max(1, min(requested or os.cpu_count() or 1, n_controllers))
 
 
