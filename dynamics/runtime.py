@@ -82,10 +82,10 @@ def configure(
     if x64 or compilation_cache:
         import jax
 
-    if x64:
-        jax.config.update("jax_enable_x64", True)
-    if compilation_cache and not os.environ.get("JLWPR_NO_COMPILATION_CACHE"):
-        jax.config.update("jax_compilation_cache_dir", compilation_cache)
+        if x64:
+            jax.config.update("jax_enable_x64", True)
+        if compilation_cache and not os.environ.get("JLWPR_NO_COMPILATION_CACHE"):
+            jax.config.update("jax_compilation_cache_dir", compilation_cache)
 
 
 def with_cpu_flags(xla_flags: str, flags: tuple[str, ...] | None = None) -> str:

@@ -50,7 +50,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
     p.add_argument("--jobs", type=int, default=None,
-                   help="controllers run at once, one per thread (default: the CPU count)")
+                   help="controllers run at once, each on its own thread and host device (default: the "
+                        "CPU count)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
