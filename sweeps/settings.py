@@ -19,8 +19,9 @@ friction is a step of up to 2 x 25 N m (joint 1) at qd = 0 that a local linear m
 follow, and an RF that straddles a velocity reversal predicts the wrong friction sign; with
 them the paper's learner beats CT on the slow asterisk (0.74 against 1.05 deg after 21.6 s).
 They make many RFs (about 2,300 per output on the quick protocol), so the capacity is a
-ceiling (8,192 per output) that a closed loop grows to as it needs (from `LOOP_CAPACITY`); a
-vmapped sweep, which cannot grow, allocates it.
+ceiling (16,384 per output; the no-prior learner held 9,730 on the full protocol) that a closed
+loop grows to as it needs (from `LOOP_CAPACITY`); a vmapped sweep, which cannot grow,
+allocates it.
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ class Settings:
     omega: float | None = None
     zeta: float = 1.0
     kappa: float = 1.0
-    capacity: int = 8192
+    capacity: int = 16384
     active_size: int = 8
     max_reg: int = 2
     lwpr: dict = dataclasses.field(default_factory=lambda: dict(LWPR_DEFAULTS))
