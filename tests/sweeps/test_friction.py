@@ -290,7 +290,8 @@ def test_smoke_protocol_shape_with_eq9(tmp_path):
 
 
 #: The claims that hold on the smoke protocol (1 slow + 1 fast training cycle) under eq9, with a
-#: margin (measured, deg: full 0.525 -> 0.279, gravity 0.987 -> 0.465, CT 0.995). On fast the
+#: margin (measured with the former 400-slot defaults, deg: full 0.525 -> 0.279, gravity 0.987 -> 0.465,
+#: CT 0.995; the quick-protocol search with room: full 0.27 -> 0.09 with the default). On fast the
 #: learners are at 6-11 deg (full_learns_fast held by 0.17 deg: not asserted).
 SMOKE_HOLDS = ("full_learns_slow", "gravity_learns_slow", "gravity_starts_worse_slow",
                "gravity_needs_longer", "full_beats_ct_slow")
