@@ -31,7 +31,9 @@ def test_dtype_is_validated_and_read_from_json(tmp_path):
 def test_float32_learner_tracks_like_float64():
     """200 control steps of the slow asterisk with the full prior: the float32 learner keeps
     float32 leaves through the scan, and its torques and tracking error agree with the float64
-    learner's to float32 precision (the float64 run is the oracle)."""
+    learner's to float32 precision (the float64 run is the oracle). The learner is the former
+    default (init_D (2, 50, 0.5), w_gen 0.1) in 64 slots, which creates few RFs in 200 steps,
+    so that no creation decision sits at the threshold where the two precisions could part."""
     robot = dynamics.puma560()
     model = dynamics.perturb(robot, scale=1.1)
     traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["slow"], 1.0 / 400.0)
@@ -44,7 +46,9 @@ def test_float32_learner_tracks_like_float64():
     params = LoopParams(control.default_gains(model, traj.q[0]))
     runs = {}
     for dt in ("float64", "float32"):
-        lw = init_lwpr(Settings(capacity=64, dtype=dt), norm_in, norm_out)
+        settings = Settings.from_dict(
+            {"capacity": 64, "dtype": dt, "lwpr": {"init_D": [2.0, 50.0, 0.5], "w_gen": 0.1}})
+        lw = init_lwpr(settings, norm_in, norm_out)
         s, log = loop.run(model, params, loop.init(traj.q[0], jnp.zeros(6), lw), ref)
         floats = [a for a in jax.tree_util.tree_leaves(s.lwpr)
                   if jnp.issubdtype(a.dtype, jnp.floating)]
