@@ -187,9 +187,12 @@ def test_grid_command_end_to_end(tmp_path):
     from sweeps import grid
 
     out = str(tmp_path / "g")
+    base = tmp_path / "base.json"  # small, and the base configuration is one of the grid's
+    base.write_text(json.dumps({"capacity": 256, "lwpr": {"init_D": [2.0, 50.0, 0.5],
+                                                          "w_gen": 0.1, "init_alpha": 10.0}}))
     argv = ["--task", "stream", "--protocol", "smoke", "--stage", "slow", "--plant", "native",
             "--w-gen", "0.1,0.3", "--init-D", "2:50:0.5,8", "--init-alpha", "10",
-            "--out", out, "--no-progress"]
+            "--config", str(base), "--out", out, "--no-progress"]
     summary = grid.run(grid.parse_args(argv))
     assert summary["n_configs"] == 4
     for name in ("sweep.csv", "sweep.json", "sweep.jsonl", "best_config.json",
