@@ -272,11 +272,14 @@ def test_shape_leaves_out_claims_of_controllers_not_run_and_flags_non_finite():
 @pytest.mark.integration
 def test_smoke_protocol_shape_with_eq9(tmp_path):
     """The smoke protocol under the eq9 reading writes the shape to summary.json and prints it;
-    the claims that hold at this length hold."""
-    out = tmp_path / "res"
+    the claims that hold at this length hold (for the learner they were measured with, the
+    former init_D and w_gen; `SMOKE_HOLDS`)."""
+    out, base = tmp_path / "res", tmp_path / "former.json"
+    base.write_text(json.dumps({"lwpr": {"init_D": [2.0, 50.0, 0.5], "w_gen": 0.1}}))
     p = subprocess.run(
         [sys.executable, "-m", "sweeps.paper", "--protocol", "smoke", "--friction", "eq9",
-         "--controllers", "full,gravity", "--no-figures", "--no-progress", "--out", str(out)],
+         "--controllers", "full,gravity", "--no-figures", "--no-progress", "--out", str(out),
+         "--config", str(base)],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT), capture_output=True, text=True,
         timeout=3000,
     )
