@@ -29,8 +29,9 @@ stiction model, as in RTB). The brax plant is first order everywhere: error O(dt
 from __future__ import annotations
 
 import contextlib
-import functools
 import io
+import sys
+import threading
 import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -160,14 +161,23 @@ def _rk4_step(robot: Robot, dt, state: NativeState, tau: jax.Array) -> NativeSta
     return NativeState(q=q + (dt / 6.0) * sum_q, qd=qd + (dt / 6.0) * sum_v)
 
 
-@functools.cache
+_MJX_IMPORT = threading.Lock()
+
+
 def _import_mjx() -> None:
     """Import ``mujoco.mjx`` (which brax imports) without its two lines about the optional
     NVIDIA Warp backend ("Failed to import warp: ..."): mjx prints them whenever Warp is not
-    installed, which is the normal case on a CPU. Any other output is passed through."""
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        import mujoco.mjx  # noqa: F401
+    installed, which is the normal case on a CPU. Any other output is passed through.
+
+    Thread-safe: `sweeps.paper` builds plants in several threads at once, and
+    ``redirect_stdout`` swaps the process-wide ``sys.stdout``; two overlapping swaps would
+    leave it pointing at a dead buffer, silencing the rest of the run."""
+    with _MJX_IMPORT:
+        if "mujoco.mjx" in sys.modules:
+            return
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            import mujoco.mjx  # noqa: F401
     for line in out.getvalue().splitlines():
         if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
             print(line)

@@ -5,6 +5,10 @@ one-step rollout, one for the closed-loop comparison (dt and sys are traced, so 
 it).
 """
 
+import os
+import subprocess
+import sys
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -335,3 +339,24 @@ def test_native_step_equals_unrolled_rk4(robot):
     a, b = jax.jit(jax.vmap(unrolled))(q, qd, tau), jax.jit(jax.vmap(looped))(q, qd, tau)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12)
+
+
+def test_mjx_import_from_threads_keeps_stdout():
+    """Plants built in several threads at once (`sweeps.paper --jobs`) import mujoco.mjx with
+    stdout redirected; overlapping redirects once left ``sys.stdout`` on a dead buffer, so the
+    run printed nothing after it. A fresh process: four threads import at once, then print."""
+    code = ("import sys, threading\n"
+            "from dynamics import plant\n"
+            "go = threading.Barrier(4)\n"
+            "def one():\n"
+            "    go.wait()\n"
+            "    plant._import_mjx()\n"
+            "ts = [threading.Thread(target=one) for _ in range(4)]\n"
+            "[t.start() for t in ts]; [t.join() for t in ts]\n"
+            "print('stdout still here', sys.stdout is sys.__stdout__)\n")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=root), timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "stdout still here True" in p.stdout
+    assert "Failed to import warp" not in p.stdout + p.stderr
