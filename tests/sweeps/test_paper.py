@@ -89,7 +89,9 @@ def test_reduced_protocol_shape(tmp_path):
 @pytest.mark.slow
 @pytest.mark.integration
 def test_quick_command_end_to_end(tmp_path):
-    out, stdout = _run_cli([], tmp_path)  # the quick protocol is the default
+    """The README's main command on its default (quick) protocol writes every output and prints
+    the tables; one learner beside CT, since the command's path is the same for all four."""
+    out, stdout = _run_cli(["--controllers", "full"], tmp_path)  # quick is the default protocol
     s = _check_outputs(out)
     assert s["protocol"] == "quick"
     assert "Table 1" in stdout and "real time" in stdout
