@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         )
         rows.append(row)
         both = ", ".join(f"{k} {row['rms'][k]:.1f}/{row['median'][k]:.1f}" for k in errors)
-        print(f"{args.stage} {row['cycle']}: {row['rms_deg']:.2f} deg | {both} N m | new@query "
+        print(f"{args.stage} {row['cycle']}: {row['rms_deg']:.2f} deg | {both} N m | new_at_query "
               f"{row['new_at_query']:.2f} | |qdd_d - qdd_obs| {row['qdd_gap']:.2f} half-widths"
               f" | {row['rfs']} RFs per output")
     with open(args.out, "w") as f:
