@@ -22,6 +22,7 @@ import dynamics  # noqa: E402
 from dynamics import mjcf  # noqa: E402
 from dynamics import plant as plants  # noqa: E402
 from dynamics.aba import aba  # noqa: E402
+from tests.subprocess_run import ROOT  # noqa: E402
 
 DT = 5e-4
 
@@ -354,9 +355,8 @@ def test_mjx_import_from_threads_keeps_stdout():
             "ts = [threading.Thread(target=one) for _ in range(4)]\n"
             "[t.start() for t in ts]; [t.join() for t in ts]\n"
             "print('stdout still here', sys.stdout is sys.__stdout__)\n")
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=root), timeout=600)
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=ROOT), timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "stdout still here True" in p.stdout
     assert "Failed to import warp" not in p.stdout + p.stderr

@@ -13,6 +13,7 @@ from sweeps import control
 from sweeps import trajectory as tr
 from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
 from sweeps.settings import Settings, init_lwpr, normalisation
+from tests.sweeps import FORMER_LWPR
 
 
 def test_dtype_is_validated_and_read_from_json(tmp_path):
@@ -47,7 +48,7 @@ def test_float32_learner_tracks_like_float64():
     runs = {}
     for dt in ("float64", "float32"):
         settings = Settings.from_dict(
-            {"capacity": 64, "dtype": dt, "lwpr": {"init_D": [2.0, 50.0, 0.5], "w_gen": 0.1}})
+            {"capacity": 64, "dtype": dt, "lwpr": FORMER_LWPR})
         lw = init_lwpr(settings, norm_in, norm_out)
         s, log = loop.run(model, params, loop.init(traj.q[0], jnp.zeros(6), lw), ref)
         floats = [a for a in jax.tree_util.tree_leaves(s.lwpr)

@@ -18,6 +18,7 @@ from sweeps import trajectory as tr
 from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
 from sweeps.settings import FRICTION_READINGS, OMEGA_DEFAULTS, InputError, Settings
 from tests.subprocess_run import ROOT
+from tests.sweeps import FORMER_LWPR
 
 READINGS = ("rtb", "eq9", "none")
 
@@ -275,7 +276,7 @@ def test_smoke_protocol_shape_with_eq9(tmp_path):
     the claims that hold at this length hold (for the learner they were measured with, the
     former init_D and w_gen; `SMOKE_HOLDS`)."""
     out, base = tmp_path / "res", tmp_path / "former.json"
-    base.write_text(json.dumps({"lwpr": {"init_D": [2.0, 50.0, 0.5], "w_gen": 0.1}}))
+    base.write_text(json.dumps({"lwpr": FORMER_LWPR}))
     p = subprocess.run(
         [sys.executable, "-m", "sweeps.paper", "--protocol", "smoke", "--friction", "eq9",
          "--controllers", "full,gravity", "--no-figures", "--no-progress", "--out", str(out),

@@ -13,6 +13,7 @@ from sweeps.experiment import experiment
 from sweeps.settings import Settings
 from sweeps.sweep import task as sweep_task
 from tests.subprocess_run import ROOT, run_python
+from tests.sweeps import FORMER_LWPR
 
 STREAM = sw.Task(kind="stream", stages=("slow",), n_cycles=(("slow", 2), ("fast", 1)), steps=120,
                  plant="native")
@@ -188,8 +189,7 @@ def test_grid_command_end_to_end(tmp_path):
 
     out = str(tmp_path / "g")
     base = tmp_path / "base.json"  # small, and the base configuration is one of the grid's
-    base.write_text(json.dumps({"capacity": 256, "lwpr": {"init_D": [2.0, 50.0, 0.5],
-                                                          "w_gen": 0.1, "init_alpha": 10.0}}))
+    base.write_text(json.dumps({"capacity": 256, "lwpr": {**FORMER_LWPR, "init_alpha": 10.0}}))
     argv = ["--task", "stream", "--protocol", "smoke", "--stage", "slow", "--plant", "native",
             "--w-gen", "0.1,0.3", "--init-D", "2:50:0.5,8", "--init-alpha", "10",
             "--config", str(base), "--out", out, "--no-progress"]
