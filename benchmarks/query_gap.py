@@ -4,7 +4,7 @@ Usage::
 
     python -m benchmarks.query_gap [--prior gravity|full] [--slow 3] [--stage fast]
                                    [--cycles 4] [--friction rtb|eq9] [--kappa 1]
-                                   [--init-D 8:200:2] [--out FILE.json]
+                                   [--init-D 8:200:2] [--ct] [--out FILE.json]
 
 The controller queries LWPR at x* = (q, q̇, q̈_d) and trains it on (q, q̇, q̈_obs) -> u
 (docs/experiment.md §5). Where tracking lags, q̈_obs is far from q̈_d, and what is learned
@@ -22,6 +22,9 @@ this prints, averaged over joints (RMS / median of |.|, N m, against the true in
   creates a prior RF, paper Fig. 1);
 - ``|q̈_d - q̈_obs|``: the median gap, in units of the RFs' initial half-width in q̈ (where
   the activation falls to w_gen).
+
+``--ct`` also prints the tracking of CT over as many cycles of ``--stage`` in a row from rest:
+the baseline for cycles that follow cycles (the tables' CT row is one cycle from rest).
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def main(argv=None) -> int:
                     help="pseudo-count of the prior's Taylor model in a new RF")
     ap.add_argument("--init-D", default=None, help="q:qd:qdd blocks of init_D (default: "
                     "the experiment's)")
+    ap.add_argument("--ct", action="store_true", help="also CT's tracking over the cycles")
     ap.add_argument("--out", default="query_gap.json")
     args = ap.parse_args(argv)
 
@@ -123,10 +127,19 @@ def main(argv=None) -> int:
         print(f"{args.stage} {row['cycle']}: {row['rms_deg']:.2f} deg | {both} N m | new_at_query "
               f"{row['new_at_query']:.2f} | |qdd_d - qdd_obs| {row['qdd_gap']:.2f} half-widths"
               f" | {row['rfs']} RFs per output")
+    ct = None
+    if args.ct:
+        ct_loop = make_closed_loop(exp.robot, LoopConfig(controller="ct"))
+        ct_state = ct_loop.init(ref.q[0], jnp.zeros(exp.robot.n), None)
+        _, r = proto.run_stage(ct_loop, exp.model, params, ct_state, ref, args.cycles,
+                               chunk=chunk)
+        ct = r.rms.mean(axis=1).tolist()
+        print(f"CT, {args.cycles} {args.stage} cycles in a row from rest: "
+              + ", ".join(f"{v:.3f}" for v in ct) + " deg")
     with open(args.out, "w") as f:
         json.dump(dict(prior=args.prior, friction=args.friction, kappa=args.kappa, slow=args.slow,
-                       stage=args.stage,
-                       settings=exp.settings.to_dict(), rows=rows), f, indent=1)
+                       stage=args.stage, settings=exp.settings.to_dict(), rows=rows,
+                       ct_rms_deg=ct), f, indent=1)
     print(f"written {args.out}")
     return 0
 
