@@ -121,13 +121,31 @@ def headroom(state: LWPRState) -> LWPRState:
     """``state`` with its capacity doubled (within the limit) while any output is fuller than
     ``FILL``: fewer chunks to run twice."""
     cfg = state.config
-    K_lim = _ceilings(cfg)[0]
-    active = np.asarray(state.store.i[..., fields(cfg).active.offset])
-    live = int(active.reshape(-1, cfg.n_out, cfg.capacity).sum(-1).max())
-    K = cfg.capacity
-    while live > FILL * K and K < K_lim:
-        K = int(min(2 * K, K_lim))
+    K = _room_for(cfg, int(_live(state).max()), cfg.capacity)
     return state if K == cfg.capacity else resize(state, capacity=K)
+
+
+def _live(state: LWPRState) -> np.ndarray:
+    """Live RFs per output, (batch..., n_out) flattened to (-1, n_out)."""
+    cfg = state.config
+    active = np.asarray(state.store.i[..., fields(cfg).active.offset])
+    return active.reshape(-1, cfg.n_out, cfg.capacity).sum(-1)
+
+
+def _room_for(cfg, need: int, K: int) -> int:
+    """The capacity from ``K`` doubled (within the limit) until ``need`` RFs fill at most
+    ``FILL`` of it."""
+    K_lim = _ceilings(cfg)[0]
+    while need > FILL * K and K < K_lim:
+        K = int(min(2 * K, K_lim))
+    return K
+
+
+def capacity_need(before: LWPRState, after: LWPRState) -> int:
+    """The RFs the fullest output of a chunk would have held with room: its live RFs after the
+    chunk plus the creations it refused (an estimate: a refused RF also changes what follows)."""
+    refused = np.asarray(after.n_refused) - np.asarray(before.n_refused)
+    return int((_live(after) + refused.reshape(-1, after.config.n_out)).max())
 
 
 def counters(state: LWPRState) -> np.ndarray:
@@ -135,14 +153,16 @@ def counters(state: LWPRState) -> np.ndarray:
     return np.array([int(np.sum(getattr(state, k))) for k in _COUNTERS])
 
 
-def next_sizes(cfg, before: np.ndarray, after: np.ndarray) -> dict[str, int]:
+def next_sizes(cfg, before: np.ndarray, after: np.ndarray, need: int = 0) -> dict[str, int]:
     """The sizes a chunk that moved the counters from ``before`` to ``after`` needed: each size
-    below its ceiling whose counter rose doubles (within the ceiling); {} if none."""
+    below its ceiling whose counter rose doubles (within the ceiling); {} if none. The capacity
+    doubles further while ``need`` RFs (`capacity_need`) would fill more than ``FILL`` of it,
+    so that a burst of new RFs costs one more compilation and one rerun, not one per doubling."""
     K_lim, R_lim, A_lim = _ceilings(cfg)
     rose = after > before
     out: dict[str, int] = {}
     if rose[0] and cfg.capacity < K_lim:
-        out["capacity"] = int(min(2 * cfg.capacity, K_lim))
+        out["capacity"] = _room_for(cfg, need, int(min(2 * cfg.capacity, K_lim)))
     if rose[1] and cfg.top_k < A_lim:
         A = int(min(2 * cfg.top_k, A_lim))
         out["active_size"] = A
@@ -170,7 +190,8 @@ def run_growing(
     before = counters(get(carry))
     while True:
         out_carry, out = run(carry)
-        sizes = next_sizes(get(carry).config, before, counters(get(out_carry)))
+        sizes = next_sizes(get(carry).config, before, counters(get(out_carry)),
+                           capacity_need(get(carry), get(out_carry)))
         if not sizes:
             return put(out_carry, tune_search(get(carry), get(out_carry))), out
         carry = put(carry, resize(get(carry), **sizes))

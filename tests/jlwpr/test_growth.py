@@ -93,6 +93,30 @@ def test_traced_fit_runs_at_its_limits_and_counts():
     assert grown.config.capacity > 64 and int(grown.n_refused[0]) == 0
 
 
+def test_a_burst_of_rfs_grows_in_one_rerun():
+    """A chunk that overflows its capacity many times over is rerun once, at a capacity with
+    room for the RFs it needed (not once per doubling), and equals the run allocated large."""
+    from jlwpr._src.grow import run_growing
+
+    X, Y = cross_data("B", 1)
+    X, Y = X[:1500], Y[:1500]
+    s0 = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0})  # no capacity limit
+    fit = jax.jit(jlwpr.fit)  # traced: runs at the capacity it is given
+    tried = []
+
+    def chunk(s):
+        tried.append(s.config.capacity)
+        return fit(s, X, Y)
+
+    grown, _ = run_growing(chunk, s0)
+    big, _ = fit(jlwpr.resize(s0, capacity=4096), X, Y)
+    n = int(jlwpr.num_rfs(big)[0])
+    assert n > 4 * 64 and int(big.n_refused[0]) == 0  # the burst: several doublings' worth
+    assert len(tried) == 2 and tried[0] == 64 and n <= tried[1]
+    assert int(grown.n_refused[0]) == 0
+    _assert_states_equal(grown, big)
+
+
 def test_resize_keeps_predictions_and_refuses_shrinking():
     X, Y = cross_data("B", 2)
     X, Y = X[:2000], Y[:2000]
