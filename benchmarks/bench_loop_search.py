@@ -76,8 +76,8 @@ def main(argv=None) -> int:
     for name, (cutoff, search) in VARIANTS.items():
         loop = make_closed_loop(robot, LoopConfig(prior="full", plant=a.plant, cutoff=cutoff))
         lw = init_lwpr(settings, norm_in, norm_out)
-        if not search:
-            lw = jlwpr.resize(lw, search_size=0)
+        if search:  # the closed loop's learner starts without it (sweeps.settings.init_lwpr)
+            lw = jlwpr.resize(lw, search_size=32)
         start = loop.init(slow.q[0], jnp.zeros(6), lw)
         row = dict(cutoff=cutoff, search=search)
         for run in range(2):  # the first run compiles every size the model grows through

@@ -310,7 +310,11 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
     )
 
 
-LOOP_CAPACITY = 512  #: RF slots per output a closed loop's learner starts with (fewer compilations).
+#: RF slots per output a closed loop's learner starts with. Each size compiles the loop anew
+#: (about a minute on 2 CPU cores), and the paper's learner holds about 500 RFs per output
+#: within its first slow cycle, past 75 % of 512 slots, so starting at 512 cost one compilation
+#: more in every protocol (docs/measurements.md, "Compilations of the closed loop").
+LOOP_CAPACITY = 1024
 
 
 def init_lwpr(
@@ -321,7 +325,10 @@ def init_lwpr(
     It is allocated at the settings' active set and PLS depth and at most ``LOOP_CAPACITY``
     slots per output; `sweeps.protocol.run_stage` grows the capacity between chunks up to
     ``settings.capacity``. A run that cannot grow (a vmapped sweep) allocates the limits
-    (`jlwpr.at_limits`).
+    (`jlwpr.at_limits`). The active-set search is off: the paper's learner creates an RF every
+    few control steps, so the search refreshes at most steps and `jlwpr`'s first chunk would
+    switch it off anyway, at the price of one more compilation of the loop
+    (`benchmarks.bench_loop_search`, docs/growth.md).
 
     The hyperparameters are the settings' (`lwpr_params`), or ``params`` (e.g. traced under
     ``jax.vmap`` in a sweep; then ``norm_in``/``norm_out`` are not needed).
@@ -340,4 +347,4 @@ def init_lwpr(
     )
     c = jlwpr.at_limits(lw).config
     return jlwpr.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, LOOP_CAPACITY)),
-                        max_reg=c.max_reg, active_size=c.active_size)
+                        max_reg=c.max_reg, active_size=c.active_size, search_size=0)

@@ -136,9 +136,9 @@ class Metrics(NamedTuple):
 
 def vmapped_model(settings, params: jlwpr.LWPRParams) -> jlwpr.LWPRState:
     """The empty learner of one vmapped configuration: at its limits (a traced run cannot
-    grow) and without the active-set search (under ``vmap`` both branches of its refresh would
-    run at every step; the search changes no result)."""
-    return jlwpr.resize(jlwpr.at_limits(init_lwpr(settings, params=params)), search_size=0)
+    grow), without the active-set search as every closed loop's (`init_lwpr`; under ``vmap``
+    both branches of its refresh would run at every step anyway)."""
+    return jlwpr.at_limits(init_lwpr(settings, params=params))
 
 
 def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,

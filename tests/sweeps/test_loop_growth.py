@@ -1,0 +1,43 @@
+"""The closed loop's learner grows between chunks (`sweeps.protocol.run_stage`): a run that
+starts small and grows equals a run allocated at its ceiling (float64)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dynamics
+import jlwpr
+from sweeps import control, settings
+from sweeps import protocol as proto
+from sweeps import trajectory as tr
+from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
+
+
+@pytest.mark.slow
+def test_growing_loop_equals_loop_at_its_ceiling(monkeypatch):
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=1.1)
+    traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["fast"], 1.0 / 400.0)
+    ref = Reference(traj.q[:300], traj.qd[:300], traj.qdd[:300])
+    norm_in, norm_out = settings.normalisation(traj, np.full(6, 50.0))
+    cfg = settings.Settings(capacity=1024)
+    loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native"))
+    params = LoopParams(control.default_gains(model, traj.q[0]))
+
+    def run(start_capacity):
+        monkeypatch.setattr(settings, "LOOP_CAPACITY", start_capacity)
+        s0 = loop.init(traj.q[0], jnp.zeros(6), settings.init_lwpr(cfg, norm_in, norm_out))
+        assert s0.lwpr.config.capacity == start_capacity
+        return proto.run_stage(loop, model, params, s0, ref, 1, chunk=100, keep=(0,))
+
+    (grown, g), (big, b) = run(64), run(1024)
+    rfs = np.asarray(jlwpr.num_rfs(big.lwpr))
+    assert rfs.min() > 64 and int(np.sum(big.lwpr.n_refused)) == 0  # it had to grow
+    assert 64 < grown.lwpr.config.capacity <= 1024
+    np.testing.assert_array_equal(np.asarray(jlwpr.num_rfs(grown.lwpr)), rfs)
+    np.testing.assert_allclose(g.q_logs[0], b.q_logs[0], rtol=0, atol=1e-12)
+    same = jlwpr.resize(grown.lwpr, capacity=1024)._replace(search=None)
+    for x, y in zip(jax.tree_util.tree_leaves(same),
+                    jax.tree_util.tree_leaves(big.lwpr._replace(search=None)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
