@@ -1,0 +1,80 @@
+"""What a size of the closed loop's store costs: its compilation, and a control step after it.
+
+Usage::
+
+    python -m benchmarks.bench_loop_sizes [--capacities 1024,2048,4096] [--controller full]
+                                          [--plant brax|native] [--out FILE.json]
+
+For each capacity (RF slots per output) the LWPR controller's loop chunk of
+``python -m sweeps.paper`` (864 control steps of the slow asterisk, the experiment's default
+learner, float64, one XLA thread) is compiled (``jit.lower().compile()``, timed) and then run
+twice from an empty model; the faster run gives µs per step. Every step reads every slot
+(cutoff 0), so the step's cost follows the capacity, and every size a growing model passes
+through is one such compilation (docs/growth.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from dynamics.runtime import configure
+
+configure(threads=1)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dynamics  # noqa: E402
+import jlwpr  # noqa: E402
+from benchmarks.timing import compiled, machine, timed  # noqa: E402
+from sweeps.cli import controller_names  # noqa: E402
+from sweeps.closed_loop import DT_CONTROL, LoopParams, Reference, make_closed_loop  # noqa: E402
+from sweeps.control import default_gains  # noqa: E402
+from sweeps.paper import loop_configs  # noqa: E402
+from sweeps.settings import Settings, init_lwpr, normalisation  # noqa: E402
+from sweeps.trajectory import SPEEDS, joint_trajectory  # noqa: E402
+
+CHUNK = 864
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--capacities", default="1024,2048,4096")
+    p.add_argument("--controller", default="full")
+    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    settings = Settings()
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=settings.model_scale)
+    traj, _ = joint_trajectory(robot, SPEEDS["slow"], DT_CONTROL)
+    tau = jax.vmap(lambda x, y, z: dynamics.inverse_dynamics(model, x, y, z))(
+        traj.q, traj.qd, traj.qdd)
+    norm_in, norm_out = normalisation(traj, np.abs(np.asarray(tau)).max(0))
+    params = LoopParams(default_gains(model, traj.q[0], omega=settings.omega, zeta=settings.zeta))
+    cfg = loop_configs(controller_names(a.controller), a.plant)[-1]
+    loop = make_closed_loop(robot, cfg)
+    piece = Reference(traj.q[:CHUNK], traj.qd[:CHUNK], traj.qdd[:CHUNK])
+    rows = []
+    for K in map(int, a.capacities.split(",")):
+        lw = jlwpr.resize(init_lwpr(settings, norm_in, norm_out), capacity=K)
+        s0 = loop.init(traj.q[0], jnp.zeros(6), lw)
+        run_k, t_compile = compiled(loop.run, model, params, s0, piece)
+        run = timed(run_k, model, params, s0, piece, repeat=2)
+        us = 1e6 * run.steady_s / CHUNK
+        rows.append(dict(capacity=K, compile_s=t_compile, us_per_step=us,
+                         realtime=1e6 * DT_CONTROL / us))
+        print(f"{cfg.name}  {K:6d} slots per output: compile {t_compile:5.1f} s, "
+              f"{us:7.0f} us per step ({rows[-1]['realtime']:.2f}x real time)", flush=True)
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(dict(meta=dict(plant=a.plant, controller=cfg.name, **machine()),
+                           results=rows), f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
