@@ -23,19 +23,15 @@ from dynamics.runtime import configure
 
 configure(threads=1)
 
-import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-import dynamics  # noqa: E402
 import jlwpr  # noqa: E402
 from benchmarks.timing import compiled, machine, timed  # noqa: E402
 from sweeps.cli import controller_names  # noqa: E402
-from sweeps.closed_loop import DT_CONTROL, LoopParams, Reference, make_closed_loop  # noqa: E402
-from sweeps.control import default_gains  # noqa: E402
+from sweeps.closed_loop import DT_CONTROL, Reference, make_closed_loop  # noqa: E402
+from sweeps.experiment import experiment  # noqa: E402
 from sweeps.paper import loop_configs  # noqa: E402
-from sweeps.settings import Settings, init_lwpr, normalisation  # noqa: E402
-from sweeps.trajectory import SPEEDS, joint_trajectory  # noqa: E402
+from sweeps.settings import init_lwpr  # noqa: E402
 
 CHUNK = 864
 
@@ -47,23 +43,17 @@ def main(argv=None) -> int:
     p.add_argument("--plant", choices=("brax", "native"), default="brax")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    settings = Settings()
-    robot = dynamics.puma560()
-    model = dynamics.perturb(robot, scale=settings.model_scale)
-    traj, _ = joint_trajectory(robot, SPEEDS["slow"], DT_CONTROL)
-    tau = jax.vmap(lambda x, y, z: dynamics.inverse_dynamics(model, x, y, z))(
-        traj.q, traj.qd, traj.qdd)
-    norm_in, norm_out = normalisation(traj, np.abs(np.asarray(tau)).max(0))
-    params = LoopParams(default_gains(model, traj.q[0], omega=settings.omega, zeta=settings.zeta))
+    exp = experiment()  # the experiment's robot, model, gains and normalisation
+    params = exp.loop_params()
     cfg = loop_configs(controller_names(a.controller), a.plant)[-1]
-    loop = make_closed_loop(robot, cfg)
-    piece = Reference(traj.q[:CHUNK], traj.qd[:CHUNK], traj.qdd[:CHUNK])
+    loop = make_closed_loop(exp.robot, cfg)
+    piece = Reference(*(x[:CHUNK] for x in exp.refs["slow"]))
     rows = []
     for K in map(int, a.capacities.split(",")):
-        lw = jlwpr.resize(init_lwpr(settings, norm_in, norm_out), capacity=K)
-        s0 = loop.init(traj.q[0], jnp.zeros(6), lw)
-        run_k, t_compile = compiled(loop.run, model, params, s0, piece)
-        run = timed(run_k, model, params, s0, piece, repeat=2)
+        lw = jlwpr.resize(init_lwpr(exp.settings, exp.norm_in, exp.norm_out), capacity=K)
+        s0 = loop.init(piece.q[0], jnp.zeros(exp.robot.n), lw)
+        run_k, t_compile = compiled(loop.run, exp.model, params, s0, piece)
+        run = timed(run_k, exp.model, params, s0, piece, repeat=2)
         us = 1e6 * run.steady_s / CHUNK
         rows.append(dict(capacity=K, compile_s=t_compile, us_per_step=us,
                          realtime=1e6 * DT_CONTROL / us))
