@@ -8,9 +8,9 @@ cycle 20, [43.2, 45.36] s; Table 2: slow 150 s -> cycle 13, fast 60 s -> cycle 2
 paper does not say how its times align with cycles]. "initial" is cycle 0. CT runs one cycle of
 each trajectory (no learning: its cycles are alike; the plant starts at rest on the reference).
 
-`run_stage` calls the jitted per-cycle scan from Python (for progress bars and to keep the logs);
-`run_cycles` is the same computation as one `lax.scan` returning only the RMS curves, a pure
-function of (model, params, initial state) for `jax.vmap` over hyperparameters (`sweeps.sweep`).
+`run_stage` calls the jitted scan of a chunk from Python (for progress bars, to keep the logs and
+to grow the learner between chunks); a sweep runs the same chunks for a batch of configurations
+(`sweeps.sweep.execution`).
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ import dataclasses
 import math
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jlwpr
@@ -156,19 +154,3 @@ def run_stage(
                                   "rms": f"{rms[-1].mean():.3f}", "rfs": int(rfs[-1][-1].sum())})
     return state, StageResult(np.stack(rms), np.concatenate(rfs), qs)
 
-
-def run_cycles(
-    loop: ClosedLoop, model, params: LoopParams, state: LoopState, ref: Reference, n: int
-) -> tuple[LoopState, jax.Array]:
-    """``n`` cycles of ``ref`` as one `lax.scan`: (final state, RMS per cycle (n, joints) deg).
-
-    Pure and traceable (``n`` static), for `jax.vmap` over ``params`` or the LWPR
-    hyperparameters in ``state.lwpr.params``.
-    """
-
-    def one(s, _):
-        s, log = loop.run(model, params, s, ref)
-        e = jnp.rad2deg(log.q - ref.q)
-        return s, jnp.sqrt(jnp.mean(e**2, axis=0))
-
-    return jax.lax.scan(one, state, None, length=n)

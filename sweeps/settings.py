@@ -20,8 +20,7 @@ follow, and an RF that straddles a velocity reversal predicts the wrong friction
 them the paper's learner beats CT on the slow asterisk (0.74 against 1.05 deg after 21.6 s).
 They make many RFs (about 2,300 per output on the quick protocol), so the capacity is a
 ceiling (16,384 per output; the no-prior learner held 9,730 on the full protocol) that a closed
-loop grows to as it needs (from `LOOP_CAPACITY`); a vmapped sweep, which cannot grow,
-allocates it.
+loop, alone or in a sweep's batch, grows to as it needs (from `LOOP_CAPACITY`).
 """
 
 from __future__ import annotations
@@ -323,9 +322,9 @@ def init_lwpr(
     """An empty LWPR model for (q, qd, qdd) -> tau whose limits are the settings' sizes.
 
     It is allocated at the settings' active set and PLS depth and at most ``LOOP_CAPACITY``
-    slots per output; `sweeps.protocol.run_stage` grows the capacity between chunks up to
-    ``settings.capacity``. A run that cannot grow (a vmapped sweep) allocates the limits
-    (`jlwpr.at_limits`). The active-set search is off: the paper's learner creates an RF every
+    slots per output; `sweeps.protocol.run_stage` (and a sweep, `sweeps.sweep.run_batch`)
+    grows the capacity between chunks up to ``settings.capacity``. A run that cannot grow (one
+    traced program) allocates the limits first (`jlwpr.at_limits`). The active-set search is off: the paper's learner creates an RF every
     few control steps, so the search refreshes at most steps and `jlwpr`'s first chunk would
     switch it off anyway, at the price of one more compilation of the loop
     (`benchmarks.bench_loop_search`, docs/growth.md).

@@ -125,10 +125,20 @@ def headroom(state: LWPRState) -> LWPRState:
     return state if K == cfg.capacity else resize(state, capacity=K)
 
 
+def _host(a: Any) -> np.ndarray:
+    """``a`` as a numpy array on this process, gathered from every process when it is sharded
+    over several (a sweep run with ``jax.distributed``; every process must call this)."""
+    if isinstance(a, jax.Array) and not a.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+    return np.asarray(a)
+
+
 def _live(state: LWPRState) -> np.ndarray:
     """Live RFs per output, (batch..., n_out) flattened to (-1, n_out)."""
     cfg = state.config
-    active = np.asarray(state.store.i[..., fields(cfg).active.offset])
+    active = _host(state.store.i[..., fields(cfg).active.offset])
     return active.reshape(-1, cfg.n_out, cfg.capacity).sum(-1)
 
 
@@ -144,13 +154,13 @@ def _room_for(cfg, need: int, K: int) -> int:
 def capacity_need(before: LWPRState, after: LWPRState) -> int:
     """The RFs the fullest output of a chunk would have held with room: its live RFs after the
     chunk plus the creations it refused (an estimate: a refused RF also changes what follows)."""
-    refused = np.asarray(after.n_refused) - np.asarray(before.n_refused)
+    refused = _host(after.n_refused) - _host(before.n_refused)
     return int((_live(after) + refused.reshape(-1, after.config.n_out)).max())
 
 
 def counters(state: LWPRState) -> np.ndarray:
     """The overflow counters (refused, saturated, capped) summed over batch and outputs."""
-    return np.array([int(np.sum(getattr(state, k))) for k in _COUNTERS])
+    return np.array([int(np.sum(_host(getattr(state, k)))) for k in _COUNTERS])
 
 
 def next_sizes(cfg, before: np.ndarray, after: np.ndarray, need: int = 0) -> dict[str, int]:
@@ -207,9 +217,9 @@ def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
     cfg = after.config
     if not cfg.uses_search:
         return after
-    steps = int(np.sum(after.n_data) - np.sum(before.n_data))
-    refreshes = int(np.sum(after.search.n_refresh) - np.sum(before.search.n_refresh))
-    full = int(np.sum(after.search.n_full) - np.sum(before.search.n_full))
+    steps = int(np.sum(_host(after.n_data)) - np.sum(_host(before.n_data)))
+    refreshes = int(np.sum(_host(after.search.n_refresh)) - np.sum(_host(before.search.n_refresh)))
+    full = int(np.sum(_host(after.search.n_full)) - np.sum(_host(before.search.n_full)))
     if steps > 64 and refreshes > steps // 2:
         return _with_search_size(after, 0)
     if full:

@@ -6,16 +6,16 @@ one row per configuration to a resumable results folder. One module per concern:
 - `sweeps.sweep.space`: the search space (axes, grids, random search, the base configuration,
   the traced values of a batch, `pack`);
 - `sweeps.sweep.task`: what a configuration runs (the closed loop, or the learner on a recorded
-  CT stream) as the pure function ``run_one`` that the sweep vmaps;
-- `sweeps.sweep.execution`: chunks of configurations through one ``jit(vmap(run_one))``
-  sharded over every device;
+  CT stream) as a `Program` of pure pieces that the sweep vmaps;
+- `sweeps.sweep.execution`: batches of configurations through those pieces, sharded over every
+  device, the learners growing between pieces;
 - `sweeps.sweep.scoring`: a configuration's results row, its score and divergence flag;
 - `sweeps.sweep.results`: the resumable ``sweep.jsonl``, its meta file and lock;
 - `sweeps.sweep.run`: `run_sweep`, the four above in order;
 - `sweeps.sweep.report`: the files and figures of a finished sweep.
 """
 
-from sweeps.sweep.execution import Batched, compile_batched, config_mesh, evaluate
+from sweeps.sweep.execution import Batched, Compiled, batched, config_mesh, evaluate, run_batch
 from sweeps.sweep.results import meta_of, open_results, read_rows, sweep_lock
 from sweeps.sweep.run import SweepResult, run_sweep
 from sweeps.sweep.scoring import best_row, make_row
@@ -38,9 +38,10 @@ from sweeps.sweep.task import (
     TASKS,
     UNITS,
     Metrics,
+    Program,
     Stream,
     Task,
-    make_run_one,
+    make_program,
     protocol_task,
     record_stream,
     stage_refs,
@@ -49,7 +50,9 @@ from sweeps.sweep.task import (
 __all__ = [
     "AXES",
     "Batched",
+    "Compiled",
     "Metrics",
+    "Program",
     "RANDOM_RANGES",
     "STATIC",
     "Stream",
@@ -59,7 +62,7 @@ __all__ = [
     "Task",
     "UNITS",
     "best_row",
-    "compile_batched",
+    "batched",
     "complete",
     "config_key",
     "config_mesh",
@@ -67,7 +70,7 @@ __all__ = [
     "evaluate",
     "grid",
     "make_row",
-    "make_run_one",
+    "make_program",
     "meta_of",
     "normalise_config",
     "open_results",
@@ -75,6 +78,7 @@ __all__ = [
     "protocol_task",
     "random_search",
     "read_rows",
+    "run_batch",
     "record_stream",
     "row_config",
     "run_sweep",

@@ -1,4 +1,4 @@
-"""What every configuration of a sweep runs: the task, its recorded stream, ``run_one``.
+"""What every configuration of a sweep runs: the task, its recorded stream, its `Program`.
 
 - ``loop``: the closed loop of the paper's protocol (docs/experiment.md §6,
   `sweeps.protocol`), the slow asterisk for ``n_slow`` cycles then the fast one for ``n_fast``
@@ -13,18 +13,20 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jlwpr
 from dynamics.priors import make_prior
-from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
+from sweeps.closed_loop import LoopConfig, LoopParams, LoopState, Reference, make_closed_loop
 from sweeps.control import learner_input
 from sweeps.experiment import STAGES, Experiment
-from sweeps.protocol import DIVERGE_DEG, PROTOCOLS, run_cycles
+from sweeps.protocol import DIVERGE_DEG, PROTOCOLS
 from sweeps.settings import init_lwpr
 
 TASKS = ("loop", "stream")
@@ -134,59 +136,82 @@ class Metrics(NamedTuple):
     refused: jax.Array  #: (joints,) RFs refused for lack of capacity.
 
 
-def vmapped_model(settings, params: jlwpr.LWPRParams) -> jlwpr.LWPRState:
-    """The empty learner of one vmapped configuration: at its limits (a traced run cannot
-    grow), without the active-set search as every closed loop's (`init_lwpr`; under ``vmap``
-    both branches of its refresh would run at every step anyway)."""
-    return jlwpr.at_limits(init_lwpr(settings, params=params))
+class Program(NamedTuple):
+    """A task for one configuration as compiled pieces run in turn, between which a sweep grows
+    the learners of all its configurations (`sweeps.sweep.execution`).
+
+    Every cycle of a stage is cut into pieces of one length, common to the stages (the gcd of
+    their cycles: 864 control steps, one fast cycle and a fifth of a slow one), so each store
+    size compiles one program for both stages.
+    """
+
+    #: hyperparameters -> carry (the learner at its start size).
+    init: Callable[[jlwpr.LWPRParams], Any]
+    #: (carry, piece) -> (carry, (joints,) the squared error summed over the piece's steps).
+    run: Callable[[Any, Any], tuple[Any, jax.Array]]
+    pieces: Callable[[str, int], list]  #: (stage, cycle) -> the cycle's pieces in order.
+    #: (stage, (..., joints) sums over a cycle's pieces) -> the cycle's error.
+    error: Callable[[str, Any], Any]
+    get: Callable[[Any], jlwpr.LWPRState]  #: the learner inside a carry.
+    put: Callable[[Any, jlwpr.LWPRState], Any]  #: the carry with another learner.
 
 
-def make_run_one(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
-                 mode: str = "taylor") -> Callable[[jlwpr.LWPRParams], Metrics]:
-    """The pure function of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
-    kappa among them) that the sweep vmaps, for the controller of a prior kind and a mode (the
-    configuration's static axes)."""
-    refs = stage_refs(exp, task)
+def _cut(T: dict[str, int]) -> int:
+    """The piece length: the largest that divides every stage's cycle."""
+    return math.gcd(*T.values())
+
+
+def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
+                 mode: str = "taylor") -> Program:
+    """The `Program` of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
+    kappa among them) for the controller of a prior kind and a mode (the configuration's static
+    axes). Its learner starts as the closed loop's (`sweeps.settings.init_lwpr`: at most
+    ``LOOP_CAPACITY`` slots per output, the search off) and grows to ``settings.capacity``.
+
+    Errors per cycle: the RMS joint error (deg) for ``loop``, sqrt(sum / T); the a-priori nMSE
+    for ``stream``, sum / T / var(torque) per joint.
+    """
     n = exp.robot.n
     if task.kind == "loop":
+        refs = stage_refs(exp, task)
+        T = {s: refs[s].q.shape[0] for s in task.stages}
+        L = _cut(T)
+        cut = {s: [Reference(*(a[i : i + L] for a in refs[s])) for i in range(0, T[s], L)]
+               for s in task.stages}
         loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=prior,
                                                       mode=mode, plant=task.plant))
+        params = LoopParams(gains=exp.gains)
 
-        def run_one(h: jlwpr.LWPRParams) -> Metrics:
-            lw = vmapped_model(exp.settings, h)
-            state = loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
-            params = LoopParams(gains=exp.gains)
-            curves = {}
-            for s in task.stages:
-                state, curves[s] = run_cycles(loop, exp.model, params, state, refs[s],
-                                              task.cycles(s))
-            return Metrics(curves, jlwpr.num_rfs(state.lwpr), state.lwpr.n_refused)
+        def init(h: jlwpr.LWPRParams) -> LoopState:
+            lw = init_lwpr(exp.settings, params=h)
+            return loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
 
-        return run_one
+        def run(state: LoopState, ref: Reference) -> tuple[LoopState, jax.Array]:
+            state, log = loop.run(exp.model, params, state, ref)
+            return state, jnp.sum(jnp.rad2deg(log.q - ref.q) ** 2, axis=0)
+
+        return Program(init, run, lambda s, c: cut[s], lambda s, e: np.sqrt(e / T[s]),
+                       get=lambda c: c.lwpr, put=lambda c, lw: c._replace(lwpr=lw))
 
     if stream is None:
         raise ValueError("a stream task needs the recorded stream (record_stream)")
-    var = {s: jnp.var(stream.y[s].reshape(-1, n), axis=0) for s in task.stages}
-    prior_fn = make_prior(exp.model, prior)
+    T = {s: stream.x[s].shape[1] for s in task.stages}
+    L = _cut(T)
+    var = {s: np.var(np.asarray(stream.y[s]).reshape(-1, n), axis=0) for s in task.stages}
+    learner = jlwpr.with_prior(None, make_prior(exp.model, prior), mode=mode)
 
-    def run_one(h: jlwpr.LWPRParams) -> Metrics:
-        learner = jlwpr.with_prior(None, prior_fn, mode=mode)
-        state = vmapped_model(exp.settings, h)
+    def sample(st: jlwpr.LWPRState, xy):
+        st, pred = learner.predict(st, xy[0])
+        st, _ = learner.update(st, xy[0], xy[1])
+        return st, (pred.mean - xy[1]) ** 2
 
-        def sample(st, xy):
-            st, pred = learner.predict(st, xy[0])
-            yp = pred.mean
-            st, _ = learner.update(st, xy[0], xy[1])
-            return st, (yp - xy[1]) ** 2
+    def run(state: jlwpr.LWPRState, xy) -> tuple[jlwpr.LWPRState, jax.Array]:
+        state, e2 = jax.lax.scan(sample, state, xy)
+        return state, jnp.sum(e2, axis=0)
 
-        def cycle(st, xy):
-            st, e2 = jax.lax.scan(sample, st, xy)
-            return st, jnp.mean(e2, axis=0)
+    def pieces(s: str, c: int) -> list:
+        x, y = stream.x[s][c], stream.y[s][c]
+        return [(x[i : i + L], y[i : i + L]) for i in range(0, T[s], L)]
 
-        curves = {}
-        for s in task.stages:
-            state, mse = jax.lax.scan(cycle, state, (stream.x[s], stream.y[s]))
-            curves[s] = mse / var[s]
-        return Metrics(curves, jlwpr.num_rfs(state), state.n_refused)
-
-    return run_one
+    return Program(lambda h: init_lwpr(exp.settings, params=h), run, pieces,
+                   lambda s, e: e / T[s] / var[s], get=lambda c: c, put=lambda c, lw: lw)

@@ -8,9 +8,14 @@ import jax
 import numpy as np
 import pytest
 
+import jlwpr
+from dynamics.priors import make_prior
+from sweeps import settings as sweep_settings
 from sweeps import sweep as sw
+from sweeps.closed_loop import LoopConfig, make_closed_loop
 from sweeps.experiment import experiment
-from sweeps.settings import Settings
+from sweeps.protocol import run_stage
+from sweeps.settings import Settings, init_lwpr
 from sweeps.sweep import task as sweep_task
 from tests.subprocess_run import ROOT, run_python
 from tests.sweeps import FORMER_LWPR
@@ -27,49 +32,108 @@ def exp():
     return experiment(Settings(capacity=16, active_size=4))
 
 
-@pytest.fixture(scope="module")
-def stream_sweep(exp, tmp_path_factory):
+def _sweep(exp, task, cfgs, out, **kw):
+    """`sw.run_sweep` counting the traces of its pieces' program (one per store size)."""
     traces = []
-    make = sweep_task.make_run_one
+    make = sweep_task.make_program
 
     def counting(*a, **k):
-        f = make(*a, **k)
+        p = make(*a, **k)
 
-        def g(h):
+        def run(carry, piece):
             traces.append(1)
-            return f(h)
+            return p.run(carry, piece)
 
-        return g
+        return p._replace(run=run)
 
-    out = str(tmp_path_factory.mktemp("stream"))
     mp = pytest.MonkeyPatch()
-    mp.setattr(sweep_task, "make_run_one", counting)
+    mp.setattr(sweep_task, "make_program", counting)
     try:
-        res = sw.run_sweep(exp, STREAM, CFGS, out, chunk=2, progress=False)
+        res = sw.run_sweep(exp, task, cfgs, out, progress=False, **kw)
     finally:
         mp.undo()
-    return res, len(traces), out
+    return res, len(traces)
 
 
-def _alone(exp, task, cfg, stream=None):
-    """One configuration run by itself: jit of the un-vmapped function."""
-    h = sw.pack(exp, [cfg])
-    h1 = jax.tree_util.tree_map(lambda a: a[0], h)
-    return jax.device_get(jax.jit(sw.make_run_one(exp, task, cfg["prior"], stream))(h1))
+@pytest.fixture(scope="module")
+def stream_sweep(exp, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("stream"))
+    res, n_traces = _sweep(exp, STREAM, CFGS, out, chunk=2)
+    return res, n_traces, out
+
+
+def _stream_alone(exp, task, cfg, stream):
+    """One configuration by itself, allocated at its ceilings: a jitted scan over each cycle's
+    samples (an a-priori prediction, then the update), no vmap, pieces or growth."""
+    h = jax.tree_util.tree_map(lambda a: a[0], sw.pack(exp, [cfg]))
+    learner = jlwpr.with_prior(None, make_prior(exp.model, cfg["prior"]), mode=cfg["mode"])
+
+    def sample(st, xy):
+        st, pred = learner.predict(st, xy[0])
+        st, _ = learner.update(st, xy[0], xy[1])
+        return st, (pred.mean - xy[1]) ** 2
+
+    cycle = jax.jit(lambda st, x, y: jax.lax.scan(sample, st, (x, y)))
+    state = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
+    curves = {}
+    for s in task.stages:
+        var = np.var(np.asarray(stream.y[s]).reshape(-1, 6), axis=0)
+        rows = []
+        for c in range(task.cycles(s)):
+            state, e2 = cycle(state, stream.x[s][c], stream.y[s][c])
+            rows.append(np.mean(np.asarray(e2), axis=0) / var)
+        curves[s] = np.stack(rows)
+    return curves, np.asarray(jlwpr.num_rfs(state))
+
+
+def _loop_alone(exp, task, cfg):
+    """One configuration by itself as `sweeps.paper` runs a controller: `protocol.run_stage`,
+    growing its learner between cycles."""
+    h = jax.tree_util.tree_map(lambda a: a[0], sw.pack(exp, [cfg]))
+    refs = sw.stage_refs(exp, task)
+    loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=cfg["prior"],
+                                                  mode=cfg["mode"], plant=task.plant))
+    state = loop.init(refs[task.stages[0]].q[0], np.zeros(6), init_lwpr(exp.settings, params=h))
+    curves = {}
+    for s in task.stages:
+        state, res = run_stage(loop, exp.model, exp.loop_params(), state, refs[s],
+                               task.cycles(s))
+        curves[s] = res.rms
+    return curves, np.asarray(jlwpr.num_rfs(state.lwpr))
 
 
 def test_sweep_equals_configurations_run_alone_and_compiles_once(exp, stream_sweep):
     res, n_traces, _ = stream_sweep
     assert len(res.rows) == 4  # the three asked for and the default
     assert res.n_computed == 4
-    assert n_traces == 1  # two chunks of two, one trace and one compilation
+    assert n_traces == 1  # two chunks of two at one store size: one trace and one compilation
     stream = sw.record_stream(exp, STREAM)
     base = sw.default_config(exp.settings)
     for cfg, row in zip(CFGS, res.rows, strict=False):
-        m = _alone(exp, STREAM, sw.complete(cfg, base), stream)
-        np.testing.assert_allclose(row["slow_curve"], m.curves["slow"].mean(1), rtol=1e-9)
-        assert row["rfs_total"] == int(m.rfs.sum())
+        curves, rfs = _stream_alone(exp, STREAM, sw.complete(cfg, base), stream)
+        np.testing.assert_allclose(row["slow_curve"], curves["slow"].mean(1), rtol=1e-9)
+        assert row["rfs_total"] == int(rfs.sum())
     assert [r["default"] for r in res.rows] == [False, False, False, True]
+
+
+def test_a_sweep_grows_its_learners_together_with_the_results_of_their_ceilings(
+        tmp_path, monkeypatch):
+    """Learners that start at 64 slots per output and grow to hold an RF per sample (the absurd
+    init_D; all configurations of a batch together) give the rows of learners allocated at
+    their ceiling, 512, from the start."""
+    monkeypatch.setattr(sweep_settings, "LOOP_CAPACITY", 64)
+    exp = experiment(Settings(capacity=512, active_size=4))
+    cfgs = [CFGS[0], CFGS[2]]
+    res, n_traces = _sweep(exp, STREAM, cfgs, str(tmp_path), chunk=2, include_default=False)
+    assert n_traces >= 2  # it compiled a piece at more than one store size
+    stream = sw.record_stream(exp, STREAM)
+    base = sw.default_config(exp.settings)
+    for cfg, row in zip(cfgs, res.rows, strict=True):
+        curves, rfs = _stream_alone(exp, STREAM, sw.complete(cfg, base), stream)
+        assert row["refused_total"] == 0
+        np.testing.assert_allclose(row["slow_curve"], curves["slow"].mean(1), rtol=1e-12)
+        assert [row[f"rfs_j{j + 1}"] for j in range(6)] == rfs.tolist()
+    assert res.rows[1]["rfs_total"] > 6 * 64  # more than the start held
 
 
 def test_diverging_configuration_is_flagged_and_isolated(stream_sweep):
@@ -145,8 +209,9 @@ def test_closed_loop_sweep_equals_configurations_run_alone(exp, tmp_path):
     assert res.n_computed == 2 and len(res.compile_s) == 1
     base = sw.default_config(exp.settings)
     for cfg, row in zip(cfgs, res.rows, strict=True):
-        m = _alone(exp, task, sw.complete(cfg, base))
-        np.testing.assert_allclose(row["slow_curve"], m.curves["slow"].mean(1), rtol=1e-9)
+        curves, rfs = _loop_alone(exp, task, sw.complete(cfg, base))
+        np.testing.assert_allclose(row["slow_curve"], curves["slow"].mean(1), rtol=1e-9)
+        assert row["rfs_total"] == int(rfs.sum())
         assert row["status"] == "ok" and row["slow_trained_avg"] < 5.0
     assert res.rows[0]["slow_curve"] != res.rows[1]["slow_curve"]
 
