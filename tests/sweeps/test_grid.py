@@ -2,7 +2,9 @@
 
 import json
 import os
+import socket
 import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -197,6 +199,51 @@ def test_sharded_over_two_host_devices_equals_unsharded(stream_sweep):
     curves = json.loads(out)
     for c, row in zip(curves, res.rows, strict=True):
         np.testing.assert_allclose(c, row["slow_curve"], rtol=1e-9)
+
+
+GROW_TWO = (
+    "import json, sys\n"
+    "from dynamics.runtime import configure, host_devices\n"
+    "host_devices(1); configure()\n"
+    "import jax\n"
+    "jax.distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))\n"
+    "from sweeps import settings, sweep as sw\n"
+    "settings.LOOP_CAPACITY = 64\n"
+    "from sweeps.experiment import experiment\n"
+    "from tests.sweeps.test_grid import STREAM, CFGS\n"
+    "exp = experiment(settings.Settings(capacity=512, active_size=4))\n"
+    "r = sw.run_sweep(exp, STREAM, [CFGS[0], CFGS[2]], sys.argv[3], chunk=2, progress=False,\n"
+    "                 include_default=False)\n"
+    "print(json.dumps([[row['slow_curve'], row['rfs_total']] for row in r.rows]))\n"
+)
+
+
+@pytest.mark.integration
+def test_two_processes_grow_their_learners_to_the_rows_of_one(tmp_path, monkeypatch):
+    """A batch split over two processes (one device each) whose learners grow from 64 slots:
+    the growth's counters are gathered from both, and the rows equal one process's."""
+    monkeypatch.setattr(sweep_settings, "LOOP_CAPACITY", 64)
+    exp = experiment(Settings(capacity=512, active_size=4))
+    res, n_traces = _sweep(exp, STREAM, [CFGS[0], CFGS[2]], str(tmp_path / "one"), chunk=2,
+                           include_default=False)
+    assert n_traces >= 2
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    procs = [subprocess.Popen([sys.executable, "-c", GROW_TWO, f"127.0.0.1:{port}", str(i),
+                               str(tmp_path / "two")], env=env, cwd=ROOT, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in (0, 1)]
+    outs = [p.communicate(timeout=900) for p in procs]
+    for p, (_, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    for out, _ in outs:  # every process holds every row
+        for (curve, rfs), row in zip(json.loads(out.strip().splitlines()[-1]), res.rows,
+                                     strict=True):
+            np.testing.assert_allclose(curve, row["slow_curve"], rtol=1e-12)
+            assert rfs == row["rfs_total"]
+    assert res.rows[1]["rfs_total"] > 6 * 64
 
 
 @pytest.mark.slow  # compile-heavy: the closed loop, swept and alone (the stream sweep's equality runs by default)
