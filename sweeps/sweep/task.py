@@ -129,11 +129,11 @@ def record_stream(exp: Experiment, task: Task) -> Stream:
 
 
 class Metrics(NamedTuple):
-    """What one configuration returns (stacked over configurations by the vmap)."""
+    """What a configuration's run gives (for a batch, each with a leading configuration axis)."""
 
-    curves: dict[str, jax.Array]  #: stage -> (cycles, joints) error per cycle.
-    rfs: jax.Array  #: (joints,) live RFs per output at the end.
-    refused: jax.Array  #: (joints,) RFs refused for lack of capacity.
+    curves: dict[str, np.ndarray]  #: stage -> (cycles, joints) error per cycle.
+    rfs: np.ndarray  #: (joints,) live RFs per output at the end.
+    refused: np.ndarray  #: (joints,) RFs refused for lack of capacity.
 
 
 class Program(NamedTuple):
