@@ -12,7 +12,9 @@ on ``--cycles`` fast asterisk cycles, 2.16 s each, from empty learners) as one b
 start at ``LOOP_CAPACITY`` slots per output and grow together between pieces. ``--at-ceiling``
 adds the same batch with learners allocated at their ceiling (``settings.capacity``), the cost
 of a sweep that does not grow. Compile time (AOT, every store size the batch visits) is measured
-apart; the run is timed on the second call. vmap efficiency = C x time(1) / time(C). Prints the
+apart; the run is timed on the second call, which starts every piece at the size the first
+call ran it at (``plan``), and the first call's run (its time less the compilations: a sweep's
+first batch, which reruns the pieces that overflowed) is printed beside it. vmap efficiency = C x time(1) / time(C). Prints the
 figures and writes them as JSON.
 """
 
@@ -71,14 +73,16 @@ def main(argv=None) -> int:
             run = timed(lambda h, b=b: sw.run_batch(b, task, h), h, repeat=1)
             out, wall = run.result, run.steady_s
             ok = int(np.isfinite(np.asarray(out.curves["fast"])).all(axis=(1, 2)).sum())
+            first = run.first_s - b.compile_s
             r = dict(variant=variant, configs=size, compile_s=b.compile_s,
-                     store_sizes=b.run.sizes, run_s=wall, sim_s=sim_s,
+                     store_sizes=b.run.sizes, run_s=wall, first_run_s=first, sim_s=sim_s,
                      throughput=size * sim_s / wall, finite=ok,
                      rfs_max=int(np.asarray(out.rfs).max()))
             results.append(r)
             print(f"{variant:7s} C={size:3d}: compile {b.compile_s:6.1f} s ({b.run.sizes} store "
-                  f"sizes), run {wall:7.2f} s, {r['throughput']:7.2f} config x sim-s / s, "
-                  f"{r['rfs_max']} RFs per output at most", flush=True)
+                  f"sizes), run {wall:7.2f} s (first batch {first:7.2f} s), "
+                  f"{r['throughput']:7.2f} config x sim-s / s, {r['rfs_max']} RFs per output "
+                  "at most", flush=True)
     for variant in starts:
         rs = [r for r in results if r["variant"] == variant]
         t1 = rs[0]["run_s"] / rs[0]["configs"]
