@@ -26,6 +26,16 @@ def _row_cumsum(m: jax.Array) -> jax.Array:
     return c - start[:, None]
 
 
+def first_n(mask: jax.Array, n: int) -> jax.Array:
+    """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
+    (-1 after the last), by a binary search of the row's cumsum."""
+    cs = _row_cumsum(mask)
+    t = jnp.broadcast_to(jnp.arange(1, n + 1, dtype=jnp.int32), (mask.shape[0], n))
+    pos = jax.vmap(lambda c, q: jnp.searchsorted(c, q, side="left", method="scan_unrolled"))(
+        cs, t)
+    return jnp.where(t <= cs[:, -1:], pos, -1).astype(jnp.int32)
+
+
 def _first_argmax(w: jax.Array) -> jax.Array:
     """Index of the first maximum of each row of ``w`` (jnp.argmax without NaNs), as two plain
     reductions: a variadic (value, index) reduce is emitted as a slow scalar loop on CPU."""

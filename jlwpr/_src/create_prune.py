@@ -135,12 +135,13 @@ def add_or_prune(
     w_sec > w_prune (docs/algorithm.md §3.3).
 
     The template and the pruning candidates are the post-update entries 0 and 1 of each
-    output's active set (``new``: unpacked, ``rows``: packed, leading axis n_out·A; ``read``:
-    their store rows; ``w``: (n_out, A) activations). Nothing is written here: the caller
+    output's active set (``new``: unpacked, ``rows``: packed, leading axis n_out·A for the
+    first A ≥ 2 entries of each output; ``read``: their store rows; ``w``: (n_out, A)
+    activations). Nothing is written here: the caller
     scatters ``rows`` and then the new RFs, so that every read happens before the writes and
     XLA updates the store in place.
     """
-    O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
+    (O, A), K = w.shape, cfg.capacity
     w_max, w_sec = w[:, 0], w[:, 1]
     g2 = read.reshape(O, A)
     g_max, g_sec = g2[:, 0], g2[:, 1]

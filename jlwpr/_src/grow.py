@@ -26,6 +26,9 @@ from .store import fields, layout
 
 FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
 DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.
+#: the search is switched off where more than 1/REFRESH_SHARE of a chunk's steps refreshed: a
+#: refresh (a pass over all slots and a top-k of them) costs about ten passes on CPU.
+REFRESH_SHARE = 8
 _R_FIELDS = ("U", "P", "SXresYres", "SSXres", "beta", "SSs2", "SSYres", "sum_w", "n_data",
              "lam", "sum_e_cv2", "H", "r")  #: RF fields with a leading PLS-direction axis.
 _COUNTERS = ("n_refused", "n_saturated", "n_capped")
@@ -43,6 +46,7 @@ def resize(
     max_reg: int | None = None,
     active_size: int | None = None,
     search_size: int | None = None,
+    active_block: int | None = None,
 ) -> LWPRState:
     """The same model with larger arrays (any leading batch axes; no computation changes).
 
@@ -50,7 +54,9 @@ def resize(
     sizes. Sizes only grow, up to the config's limits. ``search_size`` sets the candidates per
     output of the search for the active set (0: every step reads all slots; the result is the
     same, only the cost differs). Switch it off for a ``vmap`` ped run: there both branches of
-    its refresh run at every step.
+    its refresh run at every step. ``active_block`` sets the rows per block of the update's
+    active set (`LWPRConfig`; 0: one vectorised update of the whole set, for ``vmap``; the
+    result is the same).
 
     Raises:
       ValueError: if a size shrinks or exceeds its limit.
@@ -68,6 +74,11 @@ def resize(
         new["search_size"] = search_size and max(search_size, new["active_size"])
     elif cfg.search_size:
         new["search_size"] = max(cfg.search_size, new["active_size"])
+    if active_block is not None:
+        if isinstance(active_block, bool) or not isinstance(active_block, int) or \
+                active_block < 0 or active_block == 1:
+            raise ValueError(f"active_block must be 0 or an integer >= 2, got {active_block!r}")
+        new["active_block"] = active_block
     ncfg = dataclasses.replace(cfg, **new)
     store = state.store
     if ncfg.max_reg != cfg.max_reg:
@@ -211,8 +222,8 @@ def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
     """``after`` with its update's search sized to the chunk it ran (no result changes):
 
     - steps that had to read all slots (more near RFs than candidates) double the candidates;
-    - where more than half the steps refreshed (a stream without locality, e.g. shuffled
-      rows), the search costs more than it saves and is switched off.
+    - where more than 1/`REFRESH_SHARE` of the steps refreshed (a stream without locality,
+      e.g. shuffled rows), the search costs more than it saves and is switched off.
     """
     cfg = after.config
     if not cfg.uses_search:
@@ -220,7 +231,7 @@ def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
     steps = int(np.sum(_host(after.n_data)) - np.sum(_host(before.n_data)))
     refreshes = int(np.sum(_host(after.search.n_refresh)) - np.sum(_host(before.search.n_refresh)))
     full = int(np.sum(_host(after.search.n_full)) - np.sum(_host(before.search.n_full)))
-    if steps > 64 and refreshes > steps // 2:
+    if steps > 64 and refreshes > steps // REFRESH_SHARE:
         return _with_search_size(after, 0)
     if full:
         return _with_search_size(after, min(2 * cfg.search_size, cfg.capacity))

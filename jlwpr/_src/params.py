@@ -45,6 +45,11 @@ class LWPRConfig:
       search_size: candidates per output of the update's search for its active set (0: every
         update reads all slots; ``jlwpr._src.search``). The search is used where the capacity
         exceeds it.
+      active_block: rows per block of the update's active set (0: the whole active set in
+        one vectorised update). The first block of each output is always updated; the RFs
+        with w > 0.001 beyond it are updated in blocks of this many rows, as many as the
+        sample needs (a loop whose trip count follows the data; inside ``vmap`` it runs the
+        batch's largest count and selects the store at every trip, so set 0 there).
 
     ``capacity``, ``max_reg`` and ``active_size`` are the allocated shapes; the three limits
     are the ceilings they may grow to between compiled chunks (`jlwpr.resize`,
@@ -69,6 +74,7 @@ class LWPRConfig:
     reg_limit: int = 0
     active_limit: int | None = None
     search_size: int = 0
+    active_block: int = 8
 
     @property
     def lin_size(self) -> int:
@@ -454,6 +460,7 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
         else _int("capacity_limit", c.capacity_limit, 2),
         active_limit=None if c.active_limit is None else _int("active_limit", c.active_limit, 2),
         search_size=_int("search_size", c.search_size, 0),
+        active_block=_int("active_block", c.active_block, 0),
         diag_only=bool(c.diag_only),
         meta=bool(c.meta),
         update_D=bool(c.update_D),
@@ -464,6 +471,8 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
                             ("active_size", c.active_size, c.active_limit)):
         if lim is not None and size > lim:
             raise ValueError(f"{name} = {size} exceeds its limit {lim}")
+    if c.active_block == 1:
+        raise ValueError("active_block must be 0 or at least 2 (the two most active RFs)")
     if 0 < c.search_size < min(c.active_size, c.capacity):
         raise ValueError(f"search_size = {c.search_size} must be 0 or at least the active set")
     return c

@@ -68,6 +68,8 @@ def update_store(
 
     select the active set -> gather its rows -> ``vmap(update_rf)`` over the RFs with
     w > 0.001 -> the a-posteriori prediction -> add or prune one RF per output -> scatter.
+    With ``cfg.active_block`` the first block of each output's active set is updated so, and
+    the rest in blocks, as many as the sample activates (`_update_rest`).
     Nothing changes where ``ok`` is False.
 
     Args:
@@ -89,41 +91,97 @@ def update_store(
     """
     lay = layout(cfg)
     O, A = cfg.n_out, cfg.top_k
+    H = min(A, cfg.active_block) if cfg.active_block else A
     act, search = active_lib.find_active(cfg, params, store, x, ok, q, search)
-    sub = lay.unpack(take_rows(store, act.read))
-    qf = act.q.reshape(-1)
-    live = jnp.isfinite(qf)
+    live = jnp.isfinite(act.q)
     w, dwdq, ddwdqdq = (jnp.where(live, k, 0.0)
-                        for k in kernels.kernel(jnp.where(live, qf, 0.0), cfg.kernel))
+                        for k in kernels.kernel(jnp.where(live, act.q, 0.0), cfg.kernel))
+    read, write = act.read.reshape(O, A), act.write.reshape(O, A)
+
+    def head(a: jax.Array) -> jax.Array:
+        return a[:, :H].reshape(-1)
+
+    def tail(a: jax.Array) -> jax.Array:
+        return a[:, H:].reshape(-1)
+
+    if H < A:  # the rest of the active set, as far as the sample activates it; first, so that
+        # the loop is the last reader of the store it is given and updates it in place
+        store, rest, rest_capped = _update_rest(
+            cfg, params, store, x, y, ok & (tail(w) > 0.001), tail(read), tail(write),
+            (tail(w), tail(dwdq), tail(ddwdqdq)), jnp.repeat(jnp.arange(O), A - H))
+    sub = lay.unpack(take_rows(store, head(read)))
     new, yp_rf, capped = jax.vmap(
         lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c)
-    )(sub, jnp.repeat(y, A), w, dwdq, ddwdqdq)
-    upd = ok & (w > 0.001)
+    )(sub, jnp.repeat(y, H), head(w), head(dwdq), head(ddwdqdq))
+    upd = ok & (head(w) > 0.001)
     new = tree_where(upd, new, sub)
-    yp = _posterior(upd & new.trustworthy, w, yp_rf, O, A)
+    sums = _weighted(upd & new.trustworthy, head(w), yp_rf, jnp.repeat(jnp.arange(O), H), O)
+    capped = jnp.any((upd & capped).reshape(O, H), axis=1)
+    if H < A:
+        sums = jax.tree_util.tree_map(jnp.add, sums, rest)
+        capped = capped | rest_capped
     edits = create_prune.add_or_prune(cfg, params, store, new, lay.pack(new, store.f.dtype),
-                                      act.read, w.reshape(O, A), x, y, ok, add)
+                                      head(read), w[:, :H], x, y, ok, add)
+    sw, swy = sums
+    yp = jnp.where(sw > 0, swy / jnp.where(sw > 0, sw, 1.0), 0.0)
     # the active set, then the new RFs (a new RF's slot is free, so when it lies in the active
     # set its row there is unchanged and the later write wins)
-    store = put_rows(store, act.write, edits.rows, drop=search is not None and q is None)
+    store = put_rows(store, head(write), edits.rows, drop=search is not None and q is None)
     if add:
         store = put_rows(store, edits.slot, edits.new_rows, drop=True)
         if search is not None:
             base = jnp.arange(O, dtype=jnp.int32) * cfg.capacity
             search = search_lib.add_slots(search, edits.slot - base, edits.written)
     flags = Flags(refused=edits.refused, pruned=edits.pruned, saturated=ok & (act.n_above > A),
-                  capped=jnp.any((upd & capped).reshape(O, A), axis=1))
+                  capped=capped)
     return store, yp, flags, search
 
 
-def _posterior(contrib: jax.Array, w: jax.Array, yp_rf: jax.Array, O: int, A: int) -> jax.Array:
-    """ŷ_p = Σ w ŷ_k / Σ w over the updated, trustworthy RFs of each output (docs/algorithm.md
-    §3.4); 0 where there are none."""
-    c = contrib.reshape(O, A)
-    wc = jnp.where(c, w.reshape(O, A), 0.0)
-    sw = jnp.sum(wc, 1)
-    ypc = jnp.where(c, yp_rf.reshape(O, A), 0.0)
-    return jnp.where(sw > 0, jnp.sum(wc * ypc, 1) / jnp.where(sw > 0, sw, 1.0), 0.0)
+def _weighted(contrib: jax.Array, w: jax.Array, yp_rf: jax.Array, out: jax.Array, O: int):
+    """(Σ w, Σ w ŷ_k) per output over the entries ``contrib`` (``out``: each entry's output),
+    the two sums of the a-posteriori prediction ŷ_p = Σ w ŷ_k / Σ w (docs/algorithm.md §3.4)."""
+    one = (out[:, None] == jnp.arange(O)[None, :]) & contrib[:, None]
+    wc = jnp.where(one, w[:, None], 0.0)
+    return jnp.sum(wc, 0), jnp.sum(wc * jnp.where(contrib, yp_rf, 0.0)[:, None], 0)
+
+
+def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
+    """The updates of the entries ``upd`` of the active set beyond each output's first block
+    (their store rows ``read``/``write``, activations ``kern`` = (w, w', w''), outputs
+    ``out``), in blocks of ``cfg.active_block`` rows: a loop of ⌈#upd / block⌉ trips.
+
+    These RFs are neither templates nor pruned (those are entries 0 and 1), and their rows
+    are disjoint from the first blocks' and from a new RF's, so the order of the writes does
+    not matter. Returns (store', (Σ w, Σ w ŷ_k) per output, capped per output).
+    """
+    lay = layout(cfg)
+    B, O, n = cfg.active_block, cfg.n_out, read.shape[0]
+    order = active_lib.first_n(upd[None, :], n)[0]
+    order = jnp.concatenate([order, jnp.full((-n % B,), -1, jnp.int32)])
+    oob = cfg.n_out * cfg.capacity + jnp.arange(B, dtype=jnp.int32)
+    zero = jnp.zeros((O,), x.dtype)
+
+    def body(carry):
+        b, store, sw, swy, capped = carry
+        e = jax.lax.dynamic_slice(order, (b * B,), (B,))
+        on = e >= 0
+        e = jnp.maximum(e, 0)
+        sub = lay.unpack(take_rows(store, read[e]))
+        w, dwdq, ddwdqdq = (k[e] for k in kern)
+        new, yp_rf, cap = jax.vmap(
+            lambda rf, yy, a, b_, c: update_rf(cfg, params, rf, x, yy, a, b_, c)
+        )(sub, y[out[e]], w, dwdq, ddwdqdq)
+        store = put_rows(store, jnp.where(on, write[e], oob), lay.pack(new, store.f.dtype),
+                         drop=True)
+        s = _weighted(on & new.trustworthy, w, yp_rf, out[e], O)
+        hit = (out[e][:, None] == jnp.arange(O)[None, :]) & (on & cap)[:, None]
+        return b + 1, store, sw + s[0], swy + s[1], capped | jnp.any(hit, 0)
+
+    count = jnp.sum(upd, dtype=jnp.int32)
+    _, store, sw, swy, capped = jax.lax.while_loop(
+        lambda c: c[0] * B < count, body,
+        (jnp.zeros((), jnp.int32), store, zero, zero, jnp.zeros((O,), bool)))
+    return store, (sw, swy), capped
 
 
 def update_impl(
@@ -195,7 +253,9 @@ def fit(
     model grows between them (``docs/growth.md``): its capacity, active set and PLS depth
     follow what it needs, up to the limits given to `init`, and the result is that of a model
     allocated at those limits. Inside ``jit`` or ``vmap`` sizes cannot change: the model is
-    resized to its limits (`grow.at_limits`) and run as one scan.
+    resized to its limits (`grow.at_limits`) and run as one scan, its active set updated as
+    one vectorised block (``active_block=0``: a loop over blocks would select the whole store
+    at every trip under ``vmap``).
 
     Args:
       state: the model.
@@ -206,8 +266,9 @@ def fit(
       (state', Yp): the final model and the (T, n_out) a-posteriori predictions.
     """
     X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
-    if grow.is_traced(state, X, Y):
-        return fit_chunk(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
+    if grow.is_traced(state, X, Y):  # perhaps under vmap: the active set in one update
+        state = grow.resize(grow.at_limits(state), active_block=0)
+        return fit_chunk(state, X, Y, jnp.ones(X.shape[0], bool))
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     return grow.fit_chunked(fit_chunk, state, X, Y, chunk)

@@ -161,12 +161,19 @@ def _cut(T: dict[str, int]) -> int:
     return math.gcd(*T.values())
 
 
+def _batched_learner(settings, h: jlwpr.LWPRParams) -> jlwpr.LWPRState:
+    """The closed loop's learner (`init_lwpr`) with its whole active set updated at once: a
+    loop over its blocks would select the batch's store at every trip under ``vmap``."""
+    return jlwpr.resize(init_lwpr(settings, params=h), active_block=0)
+
+
 def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
                  mode: str = "taylor") -> Program:
     """The `Program` of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
     kappa among them) for the controller of a prior kind and a mode (the configuration's static
     axes). Its learner starts as the closed loop's (`sweeps.settings.init_lwpr`: at most
-    ``LOOP_CAPACITY`` slots per output, the search off) and grows to ``settings.capacity``.
+    ``LOOP_CAPACITY`` slots per output, the search off, the active set in one block) and grows
+    to ``settings.capacity``.
 
     Errors per cycle: the RMS joint error (deg) for ``loop``, sqrt(sum / T); the a-priori nMSE
     for ``stream``, sum / T / var(torque) per joint.
@@ -183,7 +190,7 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
         params = LoopParams(gains=exp.gains)
 
         def init(h: jlwpr.LWPRParams) -> LoopState:
-            lw = init_lwpr(exp.settings, params=h)
+            lw = _batched_learner(exp.settings, h)
             return loop.init(refs[task.stages[0]].q[0], jnp.zeros(n), lw)
 
         def run(state: LoopState, ref: Reference) -> tuple[LoopState, jax.Array]:
@@ -213,5 +220,5 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
         x, y = stream.x[s][c], stream.y[s][c]
         return [(x[i : i + L], y[i : i + L]) for i in range(0, T[s], L)]
 
-    return Program(lambda h: init_lwpr(exp.settings, params=h), run, pieces,
+    return Program(lambda h: _batched_learner(exp.settings, h), run, pieces,
                    lambda s, e: e / T[s] / var[s], get=lambda c: c, put=lambda c, lw: lw)

@@ -134,6 +134,11 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     limited = jlwpr.init(2, 1, capacity=100)
     with pytest.raises(ValueError, match="up to 100"):
         jlwpr.resize(limited, capacity=128)
+    for bad in (1, -2, 2.0, True):
+        with pytest.raises(ValueError, match="active_block"):
+            jlwpr.resize(s, active_block=bad)
+    with pytest.raises(ValueError, match="active_block"):
+        jlwpr.init(2, 1, active_block=1)
 
 
 def _without_search(state):
@@ -206,3 +211,31 @@ def test_search_switches_itself_off_without_locality():
     b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
     assert not a.config.uses_search
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("block", [2, 8])
+def test_active_set_in_blocks_equals_one_vectorised_update(block):
+    """Beyond each output's first block, the RFs a sample activates are updated in blocks of
+    ``active_block`` rows, as many blocks as the sample needs: every leaf and prediction equals
+    the update of the whole active set at once (``active_block=0``), on the Puma stream with
+    three outputs whose samples activate more RFs than the first block holds (float64; 1e-10:
+    XLA vectorises the rows of a block and of the whole set differently, and the round-off of
+    2,000 updates reaches a few 1e-12)."""
+    import dynamics
+
+    X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), 2000, seed=3)
+    Y = Y[:, :3]
+    s0 = jlwpr.init(18, 3, init_D=0.25, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
+                    norm_out=Y.std(0))
+    s0 = jlwpr.resize(s0, capacity=256, active_size=32, search_size=0)
+    a, ya = jlwpr.fit(jlwpr.resize(s0, active_block=block), X, Y, chunk=500)
+    b, yb = jlwpr.fit(jlwpr.resize(s0, active_block=0), X, Y, chunk=500)
+    assert (a.config.active_block, b.config.active_block) == (block, 0)
+    np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
+    np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-10, atol=1e-10)
+    _assert_states_equal(a, b, tol=1e-10)
+    # the blocks were needed: an active set of `block` RFs saturates on this stream
+    small = jlwpr.fit(jlwpr.init(18, 3, init_D=0.25, w_gen=0.2, init_alpha=50.0,
+                                 norm_in=X.std(0), norm_out=Y.std(0), active_size=block),
+                      X, Y, chunk=500)[0]
+    assert int(small.n_saturated.sum()) > 0
