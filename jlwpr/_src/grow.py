@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .params import check_active_block
 from .state import LWPRState, empty_search
 from .store import fields, layout
 
@@ -75,10 +76,7 @@ def resize(
     elif cfg.search_size:
         new["search_size"] = max(cfg.search_size, new["active_size"])
     if active_block is not None:
-        if isinstance(active_block, bool) or not isinstance(active_block, int) or \
-                active_block < 0 or active_block == 1:
-            raise ValueError(f"active_block must be 0 or an integer >= 2, got {active_block!r}")
-        new["active_block"] = active_block
+        new["active_block"] = check_active_block(active_block)
     ncfg = dataclasses.replace(cfg, **new)
     store = state.store
     if ncfg.max_reg != cfg.max_reg:

@@ -414,6 +414,14 @@ def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
     make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, **p)
 
 
+def check_active_block(v: Any) -> int:
+    """``v`` as a valid `LWPRConfig.active_block`: 0, or an integer ≥ 2 (the first block holds
+    the two most active RFs)."""
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0 or v == 1:
+        raise ValueError(f"active_block must be 0 or an integer >= 2, got {v!r}")
+    return int(v)
+
+
 def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
     """Validate the static switches, shapes and limits (the fields of :class:`LWPRConfig`,
     its defaults where not given) and return the config.
@@ -460,7 +468,7 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
         else _int("capacity_limit", c.capacity_limit, 2),
         active_limit=None if c.active_limit is None else _int("active_limit", c.active_limit, 2),
         search_size=_int("search_size", c.search_size, 0),
-        active_block=_int("active_block", c.active_block, 0),
+        active_block=check_active_block(c.active_block),
         diag_only=bool(c.diag_only),
         meta=bool(c.meta),
         update_D=bool(c.update_D),
@@ -471,8 +479,6 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
                             ("active_size", c.active_size, c.active_limit)):
         if lim is not None and size > lim:
             raise ValueError(f"{name} = {size} exceeds its limit {lim}")
-    if c.active_block == 1:
-        raise ValueError("active_block must be 0 or at least 2 (the two most active RFs)")
     if 0 < c.search_size < min(c.active_size, c.capacity):
         raise ValueError(f"search_size = {c.search_size} must be 0 or at least the active set")
     return c

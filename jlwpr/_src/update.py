@@ -110,9 +110,8 @@ def update_store(
             cfg, params, store, x, y, ok & (tail(w) > 0.001), tail(read), tail(write),
             (tail(w), tail(dwdq), tail(ddwdqdq)), jnp.repeat(jnp.arange(O), A - H))
     sub = lay.unpack(take_rows(store, head(read)))
-    new, yp_rf, capped = jax.vmap(
-        lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c)
-    )(sub, jnp.repeat(y, H), head(w), head(dwdq), head(ddwdqdq))
+    new, yp_rf, capped = _update_rows(cfg, params, sub, x, jnp.repeat(y, H),
+                                      (head(w), head(dwdq), head(ddwdqdq)))
     upd = ok & (head(w) > 0.001)
     new = tree_where(upd, new, sub)
     sums = _weighted(upd & new.trustworthy, head(w), yp_rf, jnp.repeat(jnp.arange(O), H), O)
@@ -135,6 +134,12 @@ def update_store(
     flags = Flags(refused=edits.refused, pruned=edits.pruned, saturated=ok & (act.n_above > A),
                   capped=capped)
     return store, yp, flags, search
+
+
+def _update_rows(cfg, params, rows: RFState, x, y, kern) -> tuple[RFState, jax.Array, jax.Array]:
+    """`update_rf` mapped over gathered rows with their targets ``y`` and ``kern`` = (w, w', w'')."""
+    return jax.vmap(lambda rf, yy, a, b, c: update_rf(cfg, params, rf, x, yy, a, b, c))(
+        rows, y, *kern)
 
 
 def _weighted(contrib: jax.Array, w: jax.Array, yp_rf: jax.Array, out: jax.Array, O: int):
@@ -166,15 +171,14 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
         e = jax.lax.dynamic_slice(order, (b * B,), (B,))
         on = e >= 0
         e = jnp.maximum(e, 0)
+        o = out[e]
         sub = lay.unpack(take_rows(store, read[e]))
-        w, dwdq, ddwdqdq = (k[e] for k in kern)
-        new, yp_rf, cap = jax.vmap(
-            lambda rf, yy, a, b_, c: update_rf(cfg, params, rf, x, yy, a, b_, c)
-        )(sub, y[out[e]], w, dwdq, ddwdqdq)
+        w = kern[0][e]
+        new, yp_rf, cap = _update_rows(cfg, params, sub, x, y[o], tuple(k[e] for k in kern))
         store = put_rows(store, jnp.where(on, write[e], oob), lay.pack(new, store.f.dtype),
                          drop=True)
-        s = _weighted(on & new.trustworthy, w, yp_rf, out[e], O)
-        hit = (out[e][:, None] == jnp.arange(O)[None, :]) & (on & cap)[:, None]
+        s = _weighted(on & new.trustworthy, w, yp_rf, o, O)
+        hit = (o[:, None] == jnp.arange(O)[None, :]) & (on & cap)[:, None]
         return b + 1, store, sw + s[0], swy + s[1], capped | jnp.any(hit, 0)
 
     count = jnp.sum(upd, dtype=jnp.int32)
