@@ -26,14 +26,30 @@ def _row_cumsum(m: jax.Array) -> jax.Array:
     return c - start[:, None]
 
 
-def first_n(mask: jax.Array, n: int) -> jax.Array:
+def first_n(mask: jax.Array, n: int, block: int = 32) -> jax.Array:
     """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
-    (-1 after the last), by a binary search of the row's cumsum."""
-    cs = _row_cumsum(mask)
-    t = jnp.broadcast_to(jnp.arange(1, n + 1, dtype=jnp.int32), (mask.shape[0], n))
-    pos = jax.vmap(lambda c, q: jnp.searchsorted(c, q, side="left", method="scan_unrolled"))(
-        cs, t)
-    return jnp.where(t <= cs[:, -1:], pos, -1).astype(jnp.int32)
+    (-1 after the last).
+
+    Without a cumsum or a binary search over K (on CPU both cost more than the distances of
+    all slots): the row is cut into blocks of ``block`` entries, their inclusive counts are
+    one small int32 product with a triangular matrix (emitted inline: a float product would be
+    a library call, which keeps XLA from compiling a small loop around it as one function),
+    and the t-th entry lies in the first block whose running count reaches t, at the position
+    in it where the count does.
+    """
+    O, K = mask.shape
+    nb = -(-K // block)
+    m = jnp.pad(mask, ((0, 0), (0, nb * block - K))).reshape(O, nb, block).astype(jnp.int32)
+    upper = jnp.triu(jnp.ones((block, block), jnp.int32))
+    within = jnp.einsum("obj,jk->obk", m, upper)  # counts inside each block, inclusive
+    total = within[:, :, -1]
+    upto = _row_cumsum(total)  # (O, nb) count up to each block's end
+    t = jnp.arange(1, n + 1, dtype=jnp.int32)
+    blk = jnp.minimum(jnp.sum(upto[:, None, :] < t[None, :, None], -1, dtype=jnp.int32), nb - 1)
+    rest = t[None, :] - jnp.take_along_axis(upto - total, blk, 1)
+    counts = jnp.take_along_axis(within, blk[:, :, None], 1)
+    pos = blk * block + jnp.sum(counts < rest[:, :, None], -1, dtype=jnp.int32)
+    return jnp.where(t[None, :] <= upto[:, -1:], pos, -1)
 
 
 def _first_argmax(w: jax.Array) -> jax.Array:
@@ -64,47 +80,27 @@ def select_active(
 ) -> tuple[jax.Array, jax.Array]:
     """A static-size active set of each row of activations, without sorting (docs/algorithm.md §8).
 
-    For each row of ``w`` (shape (O, K)) returns ``size`` distinct slot indices: the most and the
-    second most active slot first, then the slots with w > ``thresh`` in index order, then
-    filler slots (w ≤ ``thresh``). If more than ``size`` slots exceed ``thresh``, the ones with
-    the highest indices are left out (the caller counts this as saturation).
+    For each row of ``w`` (shape (O, K), K ≥ 2) returns ``size`` entries: the most and the
+    second most active slot first, then the other slots with w > ``thresh`` in index order
+    (`first_n`), then -1 (no slot). If more than ``size`` slots exceed ``thresh``, the ones
+    with the highest indices are left out (the caller counts this as saturation).
 
     Args:
       w: (O, K) activations (no NaNs).
-      size: static number of slots A ≤ K.
+      size: static number of entries A ≥ 2.
       thresh: activation threshold (0.001 in updates, the cutoff in predictions).
 
     Returns:
-      (idx, n_above): (O, A) int32 indices and (O,) the number of slots with w > thresh.
+      (idx, n_above): (O, A) int32 slots (-1: none) and (O,) the number of slots with
+      w > thresh.
     """
-    O, K = w.shape
+    K = w.shape[1]
     ar = jnp.arange(K, dtype=jnp.int32)
     i_max = _first_argmax(w)
     is_max = ar[None, :] == i_max[:, None]
     i_sec = _first_argmax(jnp.where(is_max, -jnp.inf, w))
-    is_sec = ar[None, :] == i_sec[:, None]
-    top = is_max | is_sec
     above = w > thresh
-    sel = above & ~top
-    n_sel = jnp.sum(sel, axis=1, dtype=jnp.int32)
-    cs_sel = _row_cumsum(sel)
-    # the inclusive count of the other ("rest") slots follows without a second cumsum: slots
-    # 0..k minus the selected and the top ones among them
-    n_top = (ar[None, :] >= i_max[:, None]).astype(jnp.int32) + (
-        ar[None, :] >= i_sec[:, None]
-    ).astype(jnp.int32)
-    cs_rest = ar[None, :] + 1 - cs_sel - n_top
-    # the t-th "other" slot (t = 0 .. size-3): the (t+1)-th selected one if t < n_sel, else the
-    # (t - n_sel + 1)-th remaining one; cumsums are non-decreasing, so a binary search finds it
-    t = jnp.broadcast_to(jnp.arange(size - 2, dtype=jnp.int32), (O, size - 2))
-    use_sel = t < n_sel[:, None]
-
-    def search(cs: jax.Array, q: jax.Array) -> jax.Array:
-        return jnp.searchsorted(cs, q, side="left", method="scan_unrolled").astype(jnp.int32)
-
-    i_a = jax.vmap(search)(cs_sel, t + 1)
-    i_b = jax.vmap(search)(cs_rest, t - n_sel[:, None] + 1)
-    others = jnp.minimum(jnp.where(use_sel, i_a, i_b), K - 1)
+    others = first_n(above & ~is_max & (ar[None, :] != i_sec[:, None]), size - 2)
     idx = jnp.concatenate([i_max[:, None], i_sec[:, None], others], axis=1)
     return idx, jnp.sum(above, axis=1, dtype=jnp.int32)
 
@@ -112,9 +108,9 @@ def select_active(
 class ActiveSet(NamedTuple):
     """The active set of one update: A slots per output, gathered and written back by row."""
 
-    slots: jax.Array  #: (n_out, A) int32 slot of each entry (-1: a filler, fewer candidates).
-    read: jax.Array  #: (n_out·A,) store rows to gather (a filler reads its output's slot 0).
-    write: jax.Array  #: (n_out·A,) store rows to scatter (a filler's is out of bounds).
+    slots: jax.Array  #: (n_out, A) int32 slot of each entry (-1: none).
+    read: jax.Array  #: (n_out·A,) store rows to gather (an entry without one reads its output's slot 0).
+    write: jax.Array  #: (n_out·A,) store rows to scatter (out of bounds for an entry without one).
     q: jax.Array  #: (n_out, A) distances at x̂ (+inf where empty).
     n_above: jax.Array  #: (n_out,) slots with w > 0.001 (more than A: saturated).
 
@@ -136,15 +132,16 @@ def find_active(
     advances only where the sample is accepted (``ok``).
     """
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
-    base = (jnp.arange(O, dtype=jnp.int32) * K)[:, None]
     thr = -kernels.q_threshold(0.001, cfg.kernel)
 
     def select(q: jax.Array, slots: jax.Array | None = None):
         # on the distances (w is decreasing in q): the exponentials only for the active set
         score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
         pos, n_above = select_active(score, A, thr)
-        qs = jnp.take_along_axis(q, pos, 1)
-        return (pos if slots is None else jnp.take_along_axis(slots, pos, 1)), qs, n_above
+        qs = jnp.where(pos >= 0, jnp.take_along_axis(q, jnp.maximum(pos, 0), 1), jnp.inf)
+        if slots is not None:
+            pos = jnp.where(pos >= 0, jnp.take_along_axis(slots, jnp.maximum(pos, 0), 1), -1)
+        return pos, qs, n_above
 
     if search is not None and q is None:
         new_search, cand = search_lib.candidates(cfg, params, store, search, x)
@@ -155,11 +152,8 @@ def find_active(
             None,
         )
         search = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new_search, search)
-        read = (jnp.maximum(idx, 0) + base).reshape(-1)
-        write = jnp.where(idx.reshape(-1) >= 0, read, O * K + jnp.arange(O * A, dtype=jnp.int32))
-        return ActiveSet(idx, read, write, qs, n_above), search
-    if q is None:
-        q = store_distances(cfg, store, x)
-    idx, qs, n_above = select(q)
-    rows = (idx + base).reshape(-1)
-    return ActiveSet(idx, rows, rows, qs, n_above), search
+    else:
+        idx, qs, n_above = select(store_distances(cfg, store, x) if q is None else q)
+    read = (jnp.maximum(idx, 0) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
+    write = jnp.where(idx.reshape(-1) >= 0, read, O * K + jnp.arange(O * A, dtype=jnp.int32))
+    return ActiveSet(idx, read, write, qs, n_above), search

@@ -216,9 +216,10 @@ def predict_store(
 
     def active_set(_: Any) -> tuple[jax.Array, jax.Array]:
         idx, _ = active_lib.select_active(score, A, -q_thr)
-        g = (idx + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
+        g = (jnp.maximum(idx, 0) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
         sub = lay.unpack(take_rows(store, g))
-        qs = jnp.take_along_axis(q, idx, 1).reshape(-1)
+        qs = jnp.where(idx >= 0, jnp.take_along_axis(q, jnp.maximum(idx, 0), 1), jnp.inf)
+        qs = qs.reshape(-1)
         return _combine(cfg, sub, weights(qs, jnp.isfinite(qs)), x, cutoff, O, A)
 
     yp, cf = jax.lax.cond(jnp.any(n_above > A), all_rfs, active_set, None)

@@ -125,7 +125,7 @@ def update_store(
     yp = jnp.where(sw > 0, swy / jnp.where(sw > 0, sw, 1.0), 0.0)
     # the active set, then the new RFs (a new RF's slot is free, so when it lies in the active
     # set its row there is unchanged and the later write wins)
-    store = put_rows(store, head(write), edits.rows, drop=search is not None and q is None)
+    store = put_rows(store, head(write), edits.rows, drop=True)
     if add:
         store = put_rows(store, edits.slot, edits.new_rows, drop=True)
         if search is not None:
