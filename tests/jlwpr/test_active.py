@@ -1,0 +1,51 @@
+"""The active set's selection (`active.first_n`, `active.select_active`) against numpy's
+``flatnonzero`` on masks of every size class: fewer slots than a block, sizes that are not a
+multiple of it, more set entries than asked for and none at all."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jlwpr._src import active
+
+SHAPES = [(1, 1), (1, 5), (3, 32), (2, 33), (6, 512), (7, 2050)]
+
+
+def first_n_oracle(mask: np.ndarray, n: int) -> np.ndarray:
+    out = np.full((mask.shape[0], n), -1)
+    for o, row in enumerate(mask):
+        hit = np.flatnonzero(row)[:n]
+        out[o, : len(hit)] = hit
+    return out
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("density", [0.0, 0.03, 0.5, 1.0])
+def test_first_n_equals_flatnonzero(shape, density):
+    rng = np.random.default_rng(shape[1])
+    mask = rng.uniform(size=shape) < density
+    for n in (1, 3, 40):
+        got = np.asarray(active.first_n(jnp.asarray(mask), n))
+        np.testing.assert_array_equal(got, first_n_oracle(mask, n))
+
+
+@pytest.mark.parametrize("shape", [s for s in SHAPES if s[1] >= 2])
+def test_select_active_two_most_active_then_the_others_in_slot_order(shape):
+    rng = np.random.default_rng(7)
+    # ties included: activations on a coarse grid, most of them zero
+    w = np.round(rng.uniform(size=shape) * (rng.uniform(size=shape) < 0.1), 1)
+    thresh = 0.05
+    for size in (2, 8, 32):
+        idx, n_above = (np.asarray(a) for a in active.select_active(jnp.asarray(w), size, thresh))
+        for o, row in enumerate(w):
+            i_max = int(np.argmax(row))  # numpy's argmax: the first maximum
+            rest = row.copy()
+            rest[i_max] = -np.inf
+            i_sec = int(np.argmax(rest))
+            others = [k for k in np.flatnonzero(row > thresh) if k not in (i_max, i_sec)]
+            want = [i_max, i_sec] + others[: size - 2]
+            want += [-1] * (size - len(want))
+            np.testing.assert_array_equal(idx[o], want)
+            assert n_above[o] == np.sum(row > thresh)
