@@ -26,30 +26,36 @@ def _row_cumsum(m: jax.Array) -> jax.Array:
     return c - start[:, None]
 
 
-def first_n(mask: jax.Array, n: int, block: int = 32) -> jax.Array:
+def first_n(mask: jax.Array, n: int) -> jax.Array:
     """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
     (-1 after the last).
 
     Without a cumsum or a binary search over K (on CPU both cost more than the distances of
-    all slots): the row is cut into blocks of ``block`` entries, their inclusive counts are
-    one small int32 product with a triangular matrix (emitted inline: a float product would be
-    a library call, which keeps XLA from compiling a small loop around it as one function),
-    and the t-th entry lies in the first block whose running count reaches t, at the position
-    in it where the count does.
+    all slots), and without a matrix product (a library call, or a scalar loop for integers):
+    each row's blocks of 32 entries are packed into one uint32 word, a block's count is the
+    word's popcount, the t-th entry lies in the first block whose running count reaches t, and
+    its bit in the word is found by five popcounts of halving bit ranges. All elementwise, so a
+    small loop around it is still compiled as one function.
     """
     O, K = mask.shape
-    nb = -(-K // block)
-    m = jnp.pad(mask, ((0, 0), (0, nb * block - K))).reshape(O, nb, block).astype(jnp.int32)
-    upper = jnp.triu(jnp.ones((block, block), jnp.int32))
-    within = jnp.einsum("obj,jk->obk", m, upper)  # counts inside each block, inclusive
-    total = within[:, :, -1]
+    nb = -(-K // 32)
+    m = jnp.pad(mask, ((0, 0), (0, nb * 32 - K))).reshape(O, nb, 32).astype(jnp.uint32)
+    word = m[..., 0]
+    for k in range(1, 32):
+        word = word | (m[..., k] << k)
+    total = jax.lax.population_count(word).astype(jnp.int32)
     upto = _row_cumsum(total)  # (O, nb) count up to each block's end
     t = jnp.arange(1, n + 1, dtype=jnp.int32)
     blk = jnp.minimum(jnp.sum(upto[:, None, :] < t[None, :, None], -1, dtype=jnp.int32), nb - 1)
-    rest = t[None, :] - jnp.take_along_axis(upto - total, blk, 1)
-    counts = jnp.take_along_axis(within, blk[:, :, None], 1)
-    pos = blk * block + jnp.sum(counts < rest[:, :, None], -1, dtype=jnp.int32)
-    return jnp.where(t[None, :] <= upto[:, -1:], pos, -1)
+    r = t[None, :] - jnp.take_along_axis(upto - total, blk, 1)  # the r-th set bit of the word
+    w = jnp.take_along_axis(word, blk, 1)
+    pos = jnp.zeros_like(r)
+    for width in (16, 8, 4, 2, 1):  # the bit lies in [pos, pos + 2 width)
+        low = jax.lax.population_count(
+            (w >> pos.astype(jnp.uint32)) & jnp.uint32((1 << width) - 1)).astype(jnp.int32)
+        past = r > low
+        r, pos = jnp.where(past, r - low, r), jnp.where(past, pos + width, pos)
+    return jnp.where(t[None, :] <= upto[:, -1:], blk * 32 + pos, -1)
 
 
 def _first_argmax(w: jax.Array) -> jax.Array:
