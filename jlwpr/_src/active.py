@@ -3,7 +3,7 @@ first free slot (docs/algorithm.md §8)."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -111,12 +111,17 @@ def select_active(
     return idx, jnp.sum(above, axis=1, dtype=jnp.int32)
 
 
+def take_entries(a: jax.Array, idx: jax.Array, fill: Any) -> jax.Array:
+    """``a``'s entries at the (O, A) positions ``idx`` along its rows, ``fill`` where idx is -1."""
+    return jnp.where(idx >= 0, jnp.take_along_axis(a, jnp.maximum(idx, 0), 1), fill)
+
+
 class ActiveSet(NamedTuple):
     """The active set of one update: A slots per output, gathered and written back by row."""
 
     slots: jax.Array  #: (n_out, A) int32 slot of each entry (-1: none).
-    read: jax.Array  #: (n_out·A,) store rows to gather (an entry without one reads its output's slot 0).
-    write: jax.Array  #: (n_out·A,) store rows to scatter (out of bounds for an entry without one).
+    read: jax.Array  #: (n_out·A,) store rows to gather (without a slot: its output's slot 0).
+    write: jax.Array  #: (n_out·A,) store rows to scatter (without a slot: out of bounds).
     q: jax.Array  #: (n_out, A) distances at x̂ (+inf where empty).
     n_above: jax.Array  #: (n_out,) slots with w > 0.001 (more than A: saturated).
 
@@ -144,10 +149,8 @@ def find_active(
         # on the distances (w is decreasing in q): the exponentials only for the active set
         score = jnp.where(jnp.isfinite(q), -q, -jnp.finfo(q.dtype).max)
         pos, n_above = select_active(score, A, thr)
-        qs = jnp.where(pos >= 0, jnp.take_along_axis(q, jnp.maximum(pos, 0), 1), jnp.inf)
-        if slots is not None:
-            pos = jnp.where(pos >= 0, jnp.take_along_axis(slots, jnp.maximum(pos, 0), 1), -1)
-        return pos, qs, n_above
+        qs = take_entries(q, pos, jnp.inf)
+        return (pos if slots is None else take_entries(slots, pos, -1)), qs, n_above
 
     if search is not None and q is None:
         new_search, cand = search_lib.candidates(cfg, params, store, search, x)

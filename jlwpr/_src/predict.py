@@ -218,8 +218,7 @@ def predict_store(
         idx, _ = active_lib.select_active(score, A, -q_thr)
         g = (jnp.maximum(idx, 0) + (jnp.arange(O, dtype=jnp.int32) * K)[:, None]).reshape(-1)
         sub = lay.unpack(take_rows(store, g))
-        qs = jnp.where(idx >= 0, jnp.take_along_axis(q, jnp.maximum(idx, 0), 1), jnp.inf)
-        qs = qs.reshape(-1)
+        qs = active_lib.take_entries(q, idx, jnp.inf).reshape(-1)
         return _combine(cfg, sub, weights(qs, jnp.isfinite(qs)), x, cutoff, O, A)
 
     yp, cf = jax.lax.cond(jnp.any(n_above > A), all_rfs, active_set, None)
