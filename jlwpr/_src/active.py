@@ -16,8 +16,8 @@ from .store import RFStore, store_distances
 
 
 def _row_cumsum(m: jax.Array) -> jax.Array:
-    """Inclusive cumsum along the rows of an (O, K) mask, as one flat 1-D cumsum (a batched
-    cumsum is lowered to a slow reduce-window on CPU)."""
+    """Inclusive int32 cumsum along the rows of an (O, K) mask or count array, as one flat 1-D
+    cumsum (a batched cumsum is lowered to a slow reduce-window on CPU)."""
     O, K = m.shape
     c = jnp.cumsum(m.reshape(-1).astype(jnp.int32)).reshape(O, K)
     if O == 1:
