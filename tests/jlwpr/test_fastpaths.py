@@ -131,3 +131,40 @@ def test_prior_learner_shared_distances_equal_separate_steps(linear_cache):
         for a, b in zip(jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(ref_model),
                         strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("capacity", [2, 50, 96, 1500])
+def test_slot_sums_equal_numpy(capacity):
+    """The one-pass sums (q_min, Σ w, Σ w ŷ_k) per output against numpy, with empty and
+    untrustworthy slots, an output without RFs and three cutoffs."""
+    dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+    rng = np.random.default_rng(capacity)
+    st = jlwpr.init(4, 3, capacity=capacity, active_size=2, max_reg=2, dtype=dtype,
+                    linear_cache=True)
+    st = jlwpr.resize(st, capacity=capacity)  # the store at its ceiling (init starts smaller)
+    K, rfs = st.config.capacity, st.rfs
+    active = rng.uniform(size=rfs.active.shape) < 0.7
+    active[1] = False  # an output without RFs: q_min = inf and both sums 0
+    st = st.with_rfs(rfs._replace(
+        active=jnp.asarray(active), trustworthy=jnp.asarray(rng.uniform(size=active.shape) < 0.8),
+        c=jnp.asarray(rng.uniform(-1, 1, rfs.c.shape).astype(dtype)),
+        D=jnp.asarray(rng.uniform(0.5, 8.0, rfs.D.shape).astype(dtype)),
+        beta0=jnp.asarray(rng.normal(size=rfs.beta0.shape).astype(dtype)),
+        mean_x=jnp.asarray(rng.uniform(-1, 1, rfs.mean_x.shape).astype(dtype))))
+    f = layout(st.config).unpack(st.store)
+    c, D, lin = (np.asarray(a, np.float64).reshape(3, K, -1) for a in (f.c, f.D, f.lin))
+    live = np.asarray(f.active).reshape(3, K)
+    trust = np.asarray(f.trustworthy).reshape(3, K)
+    tol = 1e-12 if dtype == np.float64 else 2e-5
+    for cutoff in (0.0, 0.001, 0.2):
+        x = rng.uniform(-1, 1, 4).astype(dtype)
+        dx = x[None, None, :] - c
+        q = np.where(live, np.sum(D * dx * dx, -1), np.inf)
+        w = np.where(live, np.exp(-0.5 * np.where(live, q, 0.0)), 0.0)
+        wc = np.where(trust & (w > cutoff), w, 0.0)
+        yk = lin[..., 0] + np.sum(lin[..., 1:] * dx, -1)
+        want = (q.min(1), wc.sum(1), (wc * yk).sum(1))
+        got = P.slot_sums(st.config, st.store, jnp.asarray(x), jnp.asarray(cutoff, dtype))
+        assert np.isinf(float(got[0][1])) and float(got[1][1]) == 0.0
+        for g, r in zip(got, want, strict=True):
+            np.testing.assert_allclose(np.asarray(g), r, rtol=tol, atol=tol)
