@@ -2,12 +2,13 @@
 
 Usage::
 
-    python -m benchmarks.bench_slot_pass [--sizes 1,8,64] [--threads 1] [--queries 50]
-                                         [--out benchmarks/results_slot_pass.json]
+    python -m benchmarks.bench_slot_pass [--sizes 1,8,64] [--capacity 1024] [--threads 1]
+                                         [--queries 50] [--out benchmarks/results_slot_pass.json]
 
 Every control step of the LWPR controller predicts at x* over all RF slots of its store and
-updates at x (the experiment's learner: 6 outputs x 400 slots, 18-D inputs, diagonal metric,
-cached linear models, float64, every slot live). This script times, through the public API and
+updates at x (the experiment's learner: 6 outputs x ``--capacity`` slots, by default the
+closed loop's starting size ``LOOP_CAPACITY``, up to the ceiling ``settings.capacity``;
+18-D inputs, diagonal metric, cached linear models, float64, every slot live). This script times, through the public API and
 under ``jax.vmap`` over C stores (C = 1: one closed loop; C = 64: a sweep's batch), as a
 ``lax.scan`` over ``--queries`` inputs inside one call (so no dispatch is timed):
 
@@ -34,6 +35,8 @@ from dynamics.runtime import configure
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1,8,64")
+    ap.add_argument("--capacity", type=int, default=None,
+                    help="slots per output (default: the closed loop's LOOP_CAPACITY)")
     ap.add_argument("--threads", type=int, default=1, help="XLA intra-op threads (NPROC)")
     ap.add_argument("--queries", type=int, default=50, help="inputs per timed call")
     ap.add_argument("--repeat", type=int, default=10, help="timed calls (the best is kept)")
@@ -47,9 +50,14 @@ def main(argv=None) -> int:
 
     import jlwpr
     from benchmarks.timing import machine, timed
-    from sweeps.settings import Settings, init_lwpr
+    from sweeps.settings import LOOP_CAPACITY, InputError, Settings, init_lwpr
 
-    state = jlwpr.at_limits(init_lwpr(Settings(), np.ones(18), np.ones(6)))
+    capacity = LOOP_CAPACITY if args.capacity is None else args.capacity
+    try:
+        settings = Settings(capacity=capacity)
+    except InputError as e:
+        ap.error(str(e))
+    state = jlwpr.resize(init_lwpr(settings, np.ones(18), np.ones(6)), capacity=capacity)
     cfg = state.config
     K, N = cfg.capacity, cfg.n_in
     S = cfg.n_out * K
@@ -97,8 +105,8 @@ def main(argv=None) -> int:
             print(f"C={C:3d} {name:<8} {us:8.1f} us/config  {r['ns_per_slot']:6.1f} ns/slot  "
                   f"{r['gb_per_s']:5.1f} GB/s of {nbytes / 1e6:.2f} MB  "
                   f"(compile {t.compile_s:.1f} s)", flush=True)
-    info = dict(slots=S, n_in=N, threads=args.threads, queries=args.queries, **machine(),
-                results=results)
+    info = dict(capacity=K, slots=S, n_in=N, threads=args.threads, queries=args.queries,
+                **machine(), results=results)
     with open(args.out, "w") as f:
         json.dump(info, f, indent=1)
     print(f"wrote {args.out}")
