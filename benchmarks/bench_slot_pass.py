@@ -7,10 +7,11 @@ Usage::
 
 Every control step of the LWPR controller predicts at x* over all RF slots of its store and
 updates at x (the experiment's learner: 6 outputs x ``--capacity`` slots, by default the
-closed loop's starting size ``LOOP_CAPACITY``, up to the ceiling ``settings.capacity``;
-18-D inputs, diagonal metric, cached linear models, float64, every slot live). This script times, through the public API and
-under ``jax.vmap`` over C stores (C = 1: one closed loop; C = 64: a sweep's batch), as a
-``lax.scan`` over ``--queries`` inputs inside one call (so no dispatch is timed):
+closed loop's starting size ``LOOP_CAPACITY``, up to the ceiling ``settings.capacity``; 18-D
+inputs, diagonal metric, cached linear models, float64, every slot live). This script times,
+through the public API and under ``jax.vmap`` over C stores (C = 1: one closed loop; C = 64:
+a sweep's batch), as a ``lax.scan`` over ``--queries`` inputs inside one call (so no dispatch
+is timed):
 
 - ``predict``: `jlwpr.predict` at one input, the pass over every slot's c, D and linear model;
 - ``update``: `jlwpr.update` at one input (its distance pass over every slot's c and D, then

@@ -150,11 +150,17 @@ def test_slot_sums_equal_numpy(capacity):
         c=jnp.asarray(rng.uniform(-1, 1, rfs.c.shape).astype(dtype)),
         D=jnp.asarray(rng.uniform(0.5, 8.0, rfs.D.shape).astype(dtype)),
         beta0=jnp.asarray(rng.normal(size=rfs.beta0.shape).astype(dtype)),
-        mean_x=jnp.asarray(rng.uniform(-1, 1, rfs.mean_x.shape).astype(dtype))))
+        mean_x=jnp.asarray(rng.uniform(-1, 1, rfs.mean_x.shape).astype(dtype)),
+        # two trusted PLS directions, so that the linear models have slopes
+        n_reg=jnp.full_like(rfs.n_reg, 2), n_data=jnp.full_like(rfs.n_data, 100.0),
+        beta=jnp.asarray(rng.normal(size=rfs.beta.shape).astype(dtype)),
+        U=jnp.asarray(rng.normal(size=rfs.U.shape).astype(dtype)),
+        P=jnp.asarray(rng.normal(size=rfs.P.shape).astype(dtype))))
     f = layout(st.config).unpack(st.store)
     c, D, lin = (np.asarray(a, np.float64).reshape(3, K, -1) for a in (f.c, f.D, f.lin))
     live = np.asarray(f.active).reshape(3, K)
     trust = np.asarray(f.trustworthy).reshape(3, K)
+    assert np.all(np.abs(lin[..., 1:]).sum(-1)[live] > 0)
     tol = 1e-12 if dtype == np.float64 else 2e-5
     for cutoff in (0.0, 0.001, 0.2):
         x = rng.uniform(-1, 1, 4).astype(dtype)
