@@ -7,7 +7,7 @@ Usage::
 
 Every control step of the LWPR controller predicts at x* over all RF slots of its store and
 updates at x (the experiment's learner: 6 outputs x ``--capacity`` slots, by default the
-closed loop's starting size ``LOOP_CAPACITY``, up to the ceiling ``settings.capacity``; 18-D
+closed loop's starting size ``LOOP_CAPACITY``, 1,024; 16,384 is the sweeps' ceiling; 18-D
 inputs, diagonal metric, cached linear models, float64, every slot live). This script times,
 through the public API and under ``jax.vmap`` over C stores (C = 1: one closed loop; C = 64:
 a sweep's batch), as a ``lax.scan`` over ``--queries`` inputs inside one call (so no dispatch
