@@ -139,7 +139,7 @@ def find_active(
 
     The two most active first, then those with w > 0.001 in slot order (`select_active`), on
     the distances of all slots (``q``, or one pass over the store) or, given a ``search``
-    cache, of its candidates when they are exact at x̂ (`search.candidates`). The cache
+    index, of its candidates when they are exact at x̂ (`search.candidates`). The index
     advances only where the sample is accepted (``ok``).
     """
     O, K, A = cfg.n_out, cfg.capacity, cfg.top_k
@@ -155,7 +155,7 @@ def find_active(
     if search is not None and q is None:
         new_search, cand = search_lib.candidates(cfg, params, store, search, x)
         idx, qs, n_above = jax.lax.cond(
-            new_search.valid,
+            cand.exact,
             lambda _: select(cand.q, cand.idx),
             lambda _: select(store_distances(cfg, store, x)),
             None,

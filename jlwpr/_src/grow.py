@@ -27,9 +27,9 @@ from .store import fields, layout
 
 FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
 DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.
-#: the search is switched off where more than 1/REFRESH_SHARE of a chunk's steps refreshed: a
-#: refresh (a pass over all slots and a top-k of them) costs about ten passes on CPU.
-REFRESH_SHARE = 8
+#: the search's candidates double where more than 1/FULL_SHARE of a chunk's steps read all
+#: slots (such a step pays for the box test and the pass over all slots).
+FULL_SHARE = 8
 _R_FIELDS = ("U", "P", "SXresYres", "SSXres", "beta", "SSs2", "SSYres", "sum_w", "n_data",
              "lam", "sum_e_cv2", "H", "r")  #: RF fields with a leading PLS-direction axis.
 _COUNTERS = ("n_refused", "n_saturated", "n_capped")
@@ -55,7 +55,7 @@ def resize(
     sizes. Sizes only grow, up to the config's limits. ``search_size`` sets the candidates per
     output of the search for the active set (0: every step reads all slots; the result is the
     same, only the cost differs). Switch it off for a ``vmap`` ped run: there both branches of
-    its refresh run at every step. ``active_block`` sets the rows per block of the update's
+    its choice between the candidates and all slots run at every step. ``active_block`` sets the rows per block of the update's
     active set (`LWPRConfig`; 0: one vectorised update of the whole set, for ``vmap``; the
     result is the same).
 
@@ -110,8 +110,8 @@ def resize(
     state = state._replace(
         store=store, config=dataclasses.replace(ncfg, search_size=cfg.search_size)
     )
-    # slot indices stay valid when slots are appended; a new candidate count starts afresh
-    if ncfg.search_size == cfg.search_size:
+    # the box index has a row per block: it starts afresh at a new size
+    if ncfg.search_size == cfg.search_size and ncfg.capacity == cfg.capacity:
         return state
     return _with_search_size(state, ncfg.search_size)
 
@@ -217,30 +217,34 @@ def run_growing(
 
 
 def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
-    """``after`` with its update's search sized to the chunk it ran (no result changes):
+    """``after`` with its update's search sized to the chunk it ran (no result changes).
 
-    - steps that had to read all slots (more near RFs than candidates) double the candidates;
-    - where more than 1/`REFRESH_SHARE` of the steps refreshed (a stream without locality,
-      e.g. shuffled rows), the search costs more than it saves and is switched off.
+    Where more than 1/`FULL_SHARE` of the steps had to read all slots (more blocks near the
+    query than the candidates hold), the candidates double while they stay within half the
+    slots; beyond that, where more than half of the steps read all slots, the stream has no
+    locality the boxes can use (e.g. shuffled rows, or RFs wider than the stream) and the
+    search is switched off.
     """
     cfg = after.config
     if not cfg.uses_search:
         return after
     steps = int(np.sum(_host(after.n_data)) - np.sum(_host(before.n_data)))
-    refreshes = int(np.sum(_host(after.search.n_refresh)) - np.sum(_host(before.search.n_refresh)))
     full = int(np.sum(_host(after.search.n_full)) - np.sum(_host(before.search.n_full)))
-    if steps > 64 and refreshes > steps // REFRESH_SHARE:
-        return _with_search_size(after, 0)
-    if full:
-        return _with_search_size(after, min(2 * cfg.search_size, cfg.capacity))
-    return after
+    if steps <= 64 or full <= steps // FULL_SHARE:
+        return after
+    size = 2 * cfg.search_size
+    if 2 * size <= cfg.capacity:
+        return _with_search_size(after, size)
+    return _with_search_size(after, 0) if 2 * full > steps else after
 
 
 def _with_search_size(state: LWPRState, size: int) -> LWPRState:
+    """``state`` with ``size`` candidates and an empty box index (its counters kept)."""
     cfg = dataclasses.replace(state.config, search_size=size)
     lead = jnp.shape(state.n_data)
     search = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, lead + a.shape),
                                     empty_search(cfg, state.params.w_gen.dtype))
+    search = search._replace(n_refresh=state.search.n_refresh, n_full=state.search.n_full)
     return state._replace(search=search, config=cfg)
 
 

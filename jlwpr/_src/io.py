@@ -155,6 +155,8 @@ def load(path: str | os.PathLike) -> LWPRState:
             continue
         t_leaves, t_def = jax.tree_util.tree_flatten(getattr(template, name))
         got = parts.get(name)
+        if name == "search" and got is not None and not _fits(got, t_leaves):
+            got = None  # the search index of an earlier design (derived: it is rebuilt)
         if got is None:  # a field this file predates: a zero counter or an empty search
             batch = parts["n_data"][0].shape
             fill = np.asarray if name == "search" else np.zeros_like
@@ -172,6 +174,13 @@ def load(path: str | os.PathLike) -> LWPRState:
                 )
         out.append(jax.tree_util.tree_unflatten(t_def, [jnp.asarray(a) for a in got]))
     return LWPRState(*out)
+
+
+def _fits(got: list[np.ndarray], t_leaves: list) -> bool:
+    """Whether a file's leaves have the template leaves' trailing shapes and dtypes."""
+    return len(got) == len(t_leaves) and all(
+        a.shape[a.ndim - np.ndim(t):] == np.shape(t) and a.dtype == np.asarray(t).dtype
+        for a, t in zip(got, t_leaves, strict=True))
 
 
 def _by_field(meta: dict, leaves: list[np.ndarray], template: LWPRState) -> dict[str, list]:

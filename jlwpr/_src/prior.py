@@ -106,8 +106,9 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     store, written, refused = create_prune.write_new(cfg, state.store, active, rfs, do)
     slot, _ = active_lib.first_free(active)
     state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
-                           search=search_lib.add_slots(state.search, slot, written)
-                           if cfg.uses_search else state.search)
+                           search=search_lib.note_rows(
+                               cfg, state.search, slot + jnp.arange(cfg.n_out) * cfg.capacity,
+                               written, rfs.c, rfs.D) if cfg.uses_search else state.search)
     state = create_prune.count_rejected(state, do, written, refused)
     return state, slot, written, b
 
@@ -124,7 +125,7 @@ def _searched(state: LWPRState, xn: jax.Array, ok: jax.Array, exact: Any, full: 
     can have w > min(0.001, 0.1 w_gen, w_prune) there), else ``full()`` over all slots; the
     cache advances where ``ok``. Returns (state', out)."""
     new, cand = search_lib.candidates(state.config, state.params, state.store, state.search, xn)
-    out = jax.lax.cond(new.valid, lambda _: exact(cand), lambda _: full(), None)
+    out = jax.lax.cond(cand.exact, lambda _: exact(cand), lambda _: full(), None)
     new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state.search)
     return state._replace(search=new), out
 

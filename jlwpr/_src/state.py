@@ -13,25 +13,28 @@ from .params import DEFAULTS, LWPRConfig, LWPRParams, check_params, make_config,
 from .rf import RFState, with_linear_models
 from .store import RFStore, empty_store, layout
 
+BLOCK = 32  #: slots per box of the search's index (`jlwpr._src.search`).
+
 
 class Search(NamedTuple):
-    """Candidate slots of the last refresh (`jlwpr._src.search`): exact within ``rho`` of
-    ``x_ref`` while ``valid``."""
+    """The search's box index (`jlwpr._src.search`): per output and block of `BLOCK` slots,
+    the box of the live centres and the least per-coordinate metric weights; it follows the
+    store while ``valid``."""
 
-    idx: jax.Array  #: (n_out, C) int32 candidate slots of each output (-1: none).
-    x_ref: jax.Array  #: (N,) normalised input of the last refresh.
-    rho: jax.Array  #: () radius (Euclidean, normalised input) of exactness.
-    valid: jax.Array  #: () bool, the candidates follow the store.
-    n_refresh: jax.Array  #: () int32, refreshes (passes over all slots) so far.
-    n_full: jax.Array  #: () int32, steps that read all slots (too many RFs near x̂).
+    lo: jax.Array  #: (n_out, blocks, N) least centre coordinate of each block (+inf: empty).
+    hi: jax.Array  #: (n_out, blocks, N) greatest centre coordinate (-inf: empty).
+    g: jax.Array  #: (n_out, blocks, N) least metric weight (`search.bound_weights`; +inf: empty).
+    valid: jax.Array  #: () bool, the boxes follow the store.
+    n_refresh: jax.Array  #: () int32, builds of the boxes (passes over all slots) so far.
+    n_full: jax.Array  #: () int32, steps that read all slots (too many blocks near x̂).
 
 
 def empty_search(cfg: LWPRConfig, dtype: Any) -> Search:
-    """A search cache to be refreshed at its first use."""
+    """A box index to be built at its first use (no blocks while the search is off)."""
     zi = jnp.zeros((), jnp.int32)
-    return Search(idx=jnp.full((cfg.n_out, cfg.search_size), -1, jnp.int32),
-                  x_ref=jnp.zeros((cfg.n_in,), dtype), rho=jnp.zeros((), dtype),
-                  valid=jnp.zeros((), bool), n_refresh=zi, n_full=zi)
+    nb = -(-cfg.capacity // BLOCK) if cfg.uses_search else 0
+    box = jnp.zeros((cfg.n_out, nb, cfg.n_in), dtype)
+    return Search(lo=box, hi=box, g=box, valid=jnp.zeros((), bool), n_refresh=zi, n_full=zi)
 
 
 class LWPRState(NamedTuple):
@@ -55,7 +58,7 @@ class LWPRState(NamedTuple):
     n_capped: jax.Array  #: (n_out,) int32, updates in which an RF needed a PLS direction
     #: beyond ``max_reg``.
     n_rejected: jax.Array  #: (n_out,) int32, new RFs rejected because their model was not finite.
-    search: Search  #: candidate slots of the update's active-set search.
+    search: Search  #: the box index of the update's search for its active set.
     config: LWPRConfig  #: static shapes and switches.
 
     @property
@@ -87,7 +90,7 @@ INITIAL_CAPACITY = 64  #: RF slots per output allocated by `init` (below a small
 INITIAL_ACTIVE = 8  #: active-set size allocated by `init`.
 
 
-INITIAL_SEARCH = 32  #: candidates per output of the update's search (`jlwpr._src.search`).
+INITIAL_SEARCH = 4 * BLOCK  #: candidates per output of the update's search (`jlwpr._src.search`).
 
 
 def init(

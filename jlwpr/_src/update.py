@@ -128,9 +128,12 @@ def update_store(
     store = put_rows(store, head(write), edits.rows, drop=True)
     if add:
         store = put_rows(store, edits.slot, edits.new_rows, drop=True)
-        if search is not None:
-            base = jnp.arange(O, dtype=jnp.int32) * cfg.capacity
-            search = search_lib.add_slots(search, edits.slot - base, edits.written)
+    if search is not None:  # the boxes follow the metrics the update changed and the new RFs
+        seen = act.slots.reshape(-1) >= 0
+        search = search_lib.note_rows(cfg, search, act.read, seen, None, store.D[act.read])
+        if add:
+            search = search_lib.note_rows(cfg, search, edits.slot, edits.written,
+                                          edits.new_rows.c, edits.new_rows.D)
     flags = Flags(refused=edits.refused, pruned=edits.pruned, saturated=ok & (act.n_above > A),
                   capped=capped)
     return store, yp, flags, search

@@ -337,7 +337,7 @@ def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
     r = jlwpr.load(v)
     assert not np.any(np.asarray(getattr(r, newest)))
     if version == 2:  # the search cache starts empty; the other new counters at zero
-        assert not bool(r.search.valid) and np.all(np.asarray(r.search.idx) == -1)
+        assert not bool(r.search.valid)
         r = r._replace(search=s.search)
         s = s._replace(n_capped=np.zeros_like(s.n_capped))
     assert_only(r, s, **{newest: np.asarray(getattr(s, newest))})

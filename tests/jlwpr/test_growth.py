@@ -1,5 +1,5 @@
 """Sizes that follow the live model: a run that grows equals a run allocated at its limits;
-the update's candidate search equals the pass over all slots."""
+the update's search by a box index equals the pass over all slots."""
 
 
 import jax
@@ -147,26 +147,28 @@ def _without_search(state):
 
 @pytest.mark.parametrize("case", ["cross", "puma"])
 def test_candidate_search_equals_the_pass_over_all_slots(case, stream4):
-    """The update's active set found among candidates (a refresh every few steps) gives the
-    model of the pass over all slots: same RFs, leaves and predictions (float64)."""
+    """The update's active set found among the box index's candidates gives the model of the
+    pass over all slots: same RFs, leaves and predictions (float64), with more RFs than
+    candidates, so that the steps that did not read all slots left RFs out."""
     if case == "cross":
         X, Y = cross_data("B", 3)
         X, Y = X[:3000], Y[:3000]
         order = np.argsort(np.arctan2(X[:, 1], X[:, 0]))  # a path around the origin
         X, Y = X[order], Y[order]
-        s0 = jlwpr.init(2, 1, **CONFIGS["B"])
+        s0 = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 200.0})
     else:
         import dynamics
 
         X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), 2500, seed=1)
         X, Y = X, Y[:, :2]
-        s0 = jlwpr.init(18, 2, init_D=0.25, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
+        s0 = jlwpr.init(18, 2, init_D=25.0, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
                         norm_out=Y.std(0))
     s0 = jlwpr.resize(s0, capacity=256)  # more slots than candidates: the search is used
     assert s0.config.uses_search
     a, ya = jlwpr.fit(s0, X, Y, chunk=500)
     b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
-    assert a.config.uses_search and int(a.search.n_refresh) < len(X) // 2
+    assert a.config.uses_search and int(a.search.n_full) < len(X) // 2
+    assert np.min(jlwpr.num_rfs(a)) > a.config.search_size
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
     _assert_states_equal(a, b)
@@ -181,13 +183,14 @@ def test_prior_learner_search_equals_the_pass_over_all_slots():
     robot = dynamics.puma560()
     X, Y = dynamics.sum_of_sines_stream(robot, 1500, seed=2)
     prior = dynamics.make_prior(dynamics.perturb(robot, scale=1.1), "full")
-    base = jlwpr.lwpr(18, 6, init_D=2.0, w_gen=0.2, kappa=10.0, norm_in=X.std(0),
+    base = jlwpr.lwpr(18, 6, init_D=25.0, w_gen=0.2, kappa=10.0, norm_in=X.std(0),
                       linear_cache=True)
     learner = jlwpr.with_prior(base, prior)
     s0 = jlwpr.resize(learner.init(), capacity=256)
     a, ya = learner.fit(s0, X, Y, chunk=500)
     b, yb = learner.fit(_without_search(s0), X, Y, chunk=500)
-    assert a.config.uses_search and 0 < int(a.search.n_refresh) < len(X) // 2
+    assert a.config.uses_search and int(a.search.n_full) < len(X) // 2
+    assert np.min(jlwpr.num_rfs(a)) > a.config.search_size
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
     _assert_states_equal(a, b)
@@ -201,9 +204,77 @@ def test_prior_learner_search_equals_the_pass_over_all_slots():
     _assert_states_equal(a, b)
 
 
+def _box_test_model(case):
+    """A model trained on a smooth stream with its box index in use, and queries on and off
+    the stream."""
+    if case == "puma":
+        import dynamics
+
+        X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), 3000, seed=4)
+        s0 = jlwpr.init(18, 2, init_D=25.0, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
+                        norm_out=Y[:, :2].std(0))
+        X, Y = X, Y[:, :2]
+    else:  # the cross function walked around the origin, with full metrics (Gershgorin)
+        X, Y = cross_data("A", 5)
+        order = np.argsort(np.arctan2(X[:, 1], X[:, 0]))
+        X, Y = X[order][:4000], Y[order][:4000]
+        s0 = jlwpr.init(2, 1, **{**CONFIGS["A"], "init_D": 800.0})
+    s0 = jlwpr.resize(s0, capacity=512, search_size=64)
+    a, _ = jlwpr.fit(s0, X, Y, chunk=500)
+    rng = np.random.default_rng(0)
+    queries = np.concatenate([X[::37], X[::61] + 0.3 * X.std(0) * rng.standard_normal(X[::61].shape)])
+    return a, queries
+
+
+@pytest.mark.parametrize("case", ["puma", "cross-full-metric"])
+def test_box_index_bounds_every_distance(case):
+    """The search's box index against the distances of all slots (numpy): at queries on and
+    off a trained stream each block's bound is at most the least distance of its live RFs, so
+    every RF above the threshold is among the candidates whenever they are exact, with the
+    distances of the pass over all slots; the boxes the updates kept up hold the boxes built
+    afresh; and the candidates leave live RFs out (the index does prune)."""
+    from jlwpr._src import search as search_lib
+    from jlwpr._src.state import BLOCK
+    from jlwpr._src.store import store_distances
+
+    a, queries = _box_test_model(case)
+    cfg, p, kept = a.config, a.params, a.search
+    assert cfg.uses_search and bool(kept.valid) and (cfg.diag_only == (case == "puma"))
+    fresh = search_lib.build(cfg, a.store, kept)
+    assert np.all(kept.lo <= fresh.lo) and np.all(kept.hi >= fresh.hi)
+    assert np.all(kept.g <= fresh.g)
+    O, K = cfg.n_out, cfg.capacity
+    nb = -(-K // BLOCK)
+    lo, hi, g = (np.asarray(v) for v in (kept.lo, kept.hi, kept.g))
+    qt = float(search_lib.threshold_distance(cfg, p))
+    exact = left_out = near_total = 0
+    for x in queries:
+        xn = np.asarray(x / p.norm_in)
+        q = np.asarray(store_distances(cfg, a.store, xn))
+        gap = np.maximum(np.maximum(lo - xn, xn - hi), 0.0)
+        with np.errstate(invalid="ignore"):
+            lb = np.where(np.isinf(lo[..., 0]), np.inf, np.sum(g * gap * gap, axis=-1))
+        least = np.pad(q, ((0, 0), (0, nb * BLOCK - K)), constant_values=np.inf)
+        least = least.reshape(O, nb, BLOCK).min(-1)
+        assert np.all(lb <= least * (1 + 1e-9))
+        _, cand = search_lib.candidates(cfg, p, a.store, kept, xn)
+        idx, cq = np.asarray(cand.idx), np.asarray(cand.q)
+        if not bool(cand.exact):
+            continue
+        exact += 1
+        for o in range(O):
+            near = np.flatnonzero(q[o] < qt)
+            near_total += near.size
+            assert set(near) <= set(idx[o][idx[o] >= 0])
+            has = idx[o] >= 0
+            np.testing.assert_allclose(cq[o][has], q[o][idx[o][has]], rtol=1e-14)
+        left_out += int(np.isfinite(q).sum() - np.isfinite(cq).sum())
+    assert exact > 0.8 * len(queries) and near_total > 0 and left_out > 0.5 * exact
+
+
 def test_search_switches_itself_off_without_locality():
-    """Shuffled samples refresh at nearly every step: the search is switched off, and the
-    result is that of the pass over all slots."""
+    """On shuffled samples nearly every step finds more blocks near it than the candidates
+    hold: the search is switched off, and the result is that of the pass over all slots."""
     X, Y = cross_data("B", 4)
     X, Y = X[:2000], Y[:2000]
     s0 = jlwpr.resize(jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0}), capacity=256)

@@ -8,6 +8,7 @@ import pytest
 
 import dynamics
 import jlwpr
+from jlwpr._src import grow
 from sweeps import control, settings
 from sweeps import protocol as proto
 from sweeps import trajectory as tr
@@ -40,4 +41,43 @@ def test_growing_loop_equals_loop_at_its_ceiling(monkeypatch):
     same = jlwpr.resize(grown.lwpr, capacity=1024)._replace(search=None)
     for x, y in zip(jax.tree_util.tree_leaves(same),
                     jax.tree_util.tree_leaves(big.lwpr._replace(search=None)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cutoff", [0.0, 0.001])
+def test_loop_with_search_equals_loop_reading_all_slots(cutoff, monkeypatch):
+    """The closed loop's learner with the search's box index (the update's active set and the
+    creation checks from its candidates, and at cutoff 0.001 the predictions too) against the
+    same loop reading every slot: equal RFs, joint logs and leaves (float64, 600 steps of the
+    fast asterisk, more RFs than candidates)."""
+    robot = dynamics.puma560()
+    model = dynamics.perturb(robot, scale=1.1)
+    traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["fast"], 1.0 / 400.0)
+    ref = Reference(traj.q[:600], traj.qd[:600], traj.qdd[:600])
+    norm_in, norm_out = settings.normalisation(traj, np.full(6, 50.0))
+    cfg = settings.Settings(capacity=1024)
+    loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native",
+                                              cutoff=cutoff))
+    params = LoopParams(control.default_gains(model, traj.q[0]))
+    monkeypatch.setattr(settings, "LOOP_CAPACITY", 256)
+    monkeypatch.setattr(grow, "tune_search", lambda before, after: after)  # keep its size
+    lw = settings.init_lwpr(cfg, norm_in, norm_out)
+
+    def run(search_size):
+        s0 = loop.init(traj.q[0], jnp.zeros(6), jlwpr.resize(lw, search_size=search_size))
+        return proto.run_stage(loop, model, params, s0, ref, 1, chunk=200, keep=(0,))
+
+    (a, la), (b, lb) = run(64), run(0)
+    assert a.lwpr.config.uses_search and not b.lwpr.config.uses_search
+    rfs = np.asarray(jlwpr.num_rfs(b.lwpr))
+    assert rfs.min() > a.lwpr.config.search_size
+    # the candidates serve the creation check and the update (and at 0.001 the prediction):
+    # where they sufficed, they left RFs out
+    uses = (3 if cutoff else 2) * ref.q.shape[0]
+    assert int(a.lwpr.search.n_full) < 0.9 * uses
+    np.testing.assert_array_equal(np.asarray(jlwpr.num_rfs(a.lwpr)), rfs)
+    np.testing.assert_allclose(la.q_logs[0], lb.q_logs[0], rtol=0, atol=1e-12)
+    for x, y in zip(jax.tree_util.tree_leaves(a.lwpr._replace(search=None)),
+                    jax.tree_util.tree_leaves(b.lwpr._replace(search=None)), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
