@@ -307,6 +307,25 @@ def test_load_refuses_files_of_another_format(tmp_path, kind):
         jlwpr.load(_not_a_model(tmp_path, kind))
 
 
+def test_load_rebuilds_a_search_index_of_the_former_design(tmp_path, trained):
+    """A file whose search cache has the former design's leaves (candidate slots, reference
+    point and radius before the box index) loads with an empty index, built at its first use;
+    every other leaf bit-identical."""
+    path = tmp_path / "model.npz"
+    jlwpr.save(path, trained)
+    with np.load(path) as f:
+        meta = json.loads(str(f["__meta__"]))
+        arrays = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
+    at = [n for n, k in meta["fields"] for _ in range(k)].index("search")
+    O, N = trained.config.n_out, trained.config.n_in
+    arrays[at : at + 3] = [np.full((O, 32), -1, np.int32), np.zeros(N), np.zeros(())]
+    np.savez(path, __meta__=np.asarray(json.dumps(meta)),
+             **{f"leaf_{i:04d}": a for i, a in enumerate(arrays)})
+    r = jlwpr.load(path)
+    assert not bool(r.search.valid) and r.search.lo.shape == trained.search.lo.shape
+    assert_only(trained._replace(search=None), r._replace(search=None))
+
+
 @pytest.mark.parametrize("version", [2, 3])
 def test_load_reads_files_that_predate_a_counter(tmp_path, trained, version):
     """A file without the newest counter (format 2: by position; format 3: by name) loads with
