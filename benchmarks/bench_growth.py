@@ -2,10 +2,13 @@
 
 Usage::
 
-    python -m benchmarks.bench_growth [--samples 48000] [--outputs 6] [--out FILE.json]
+    python -m benchmarks.bench_growth [--samples 48000] [--outputs 6] [--init-d 0.25]
+                                       [--capacity 1500] [--no-search] [--out FILE.json]
 
 The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
-init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread. It
+init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread.
+``--init-d`` sets init_D (larger: narrower RFs, more of them), ``--capacity`` the ceiling of
+RFs per output, ``--no-search`` switches the search for the active set off. It
 prints the wall time of the first pass from an empty model (compilations and growth included;
 the seconds spent compiling apart),
 the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
@@ -22,10 +25,22 @@ import json
 from dynamics.runtime import configure
 
 
+def _search_info(before, after) -> dict:
+    """The search's candidates per output at the end (0: off) and its steps that read all
+    slots in between (the counters carry over a change of sizes)."""
+    if not hasattr(after, "search"):  # code from before the search
+        return dict(size=0, full_reads=0)
+    return dict(size=after.config.search_size if after.config.uses_search else 0,
+                full_reads=int(after.search.n_full) - int(before.search.n_full))
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--samples", type=int, default=48000)
-    p.add_argument("--outputs", type=int, default=6, choices=(1, 6))
+    p.add_argument("--outputs", type=int, default=6, choices=range(1, 7))
+    p.add_argument("--init-d", type=float, default=0.25)
+    p.add_argument("--capacity", type=int, default=1500)
+    p.add_argument("--no-search", action="store_true")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     configure(threads=1)
@@ -41,8 +56,10 @@ def main(argv=None) -> dict:
     test = np.zeros(len(X), bool)
     test[::11] = True
     Xtr, Ytr = X[~test], Y[~test]
-    state = jlwpr.init(18, args.outputs, capacity=1500, init_D=0.25, w_gen=0.2, init_alpha=50.0,
-                       norm_in=X.std(0), norm_out=Y.std(0))
+    state = jlwpr.init(18, args.outputs, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
+                       init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
+    if args.no_search:
+        state = jlwpr.resize(state, search_size=0)
     run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # the first pass, from the empty model
     (state, _), first, first_compile = run.result, run.first_s, run.compile_s
     run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # a second pass, from the trained model
@@ -57,12 +74,15 @@ def main(argv=None) -> dict:
     out = dict(
         samples=int(len(Xtr)),
         outputs=args.outputs,
+        init_D=args.init_d,
+        capacity_limit=args.capacity,
         first_pass_s=first,
         first_pass_compile_s=first_compile,
         first_pass_per_s=len(Xtr) / first,
         steady_per_s=len(Xtr) / steady,
         second_pass_compile_s=steady_compile,
         sizes=dict(capacity=cfg.capacity, max_reg=cfg.max_reg, active_size=cfg.top_k),
+        search=_search_info(state, again),
         n_rfs=np.asarray(jlwpr.num_rfs(state)).tolist(),
         n_refused=np.asarray(state.n_refused).tolist(),
         n_saturated=np.asarray(state.n_saturated).tolist(),
@@ -74,7 +94,7 @@ def main(argv=None) -> dict:
     )
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
           f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling), steady {out['steady_per_s']:.0f}"
-          f" samples/s; sizes {out['sizes']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
+          f" samples/s; sizes {out['sizes']}; search {out['search']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
           f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}; "
           f"{out['bytes_per_slot']:.0f} bytes per slot; predict 10,000 queries: "
           f"{predict_first:.1f} s (with compilation), {predict_again:.1f} s again")

@@ -17,7 +17,8 @@ model with room for ``--capacity`` RFs per output, in three variants:
 
 It prints and writes (``--out``) per variant the wall time per control step of each stage (of
 a second run from the same start, so without compilation), the RMS joint error (deg) of every
-cycle, the RFs at the end and the search's refreshes; the first
+cycle, the RFs at the end, the search's size at the end and its steps that read all slots
+(over both runs); the first
 two variants must give the same errors (the search is exact), the third shows what the cutoff
 changes. One XLA thread (``NPROC=1``), float64.
 """
@@ -76,8 +77,9 @@ def main(argv=None) -> int:
     for name, (cutoff, search) in VARIANTS.items():
         loop = make_closed_loop(robot, LoopConfig(prior="full", plant=a.plant, cutoff=cutoff))
         lw = init_lwpr(settings, norm_in, norm_out)
-        if search:  # the closed loop's learner starts without it (sweeps.settings.init_lwpr)
-            lw = jlwpr.resize(lw, search_size=32)
+        if search:  # the closed loop's learner starts without it (sweeps.settings.init_lwpr);
+            # 128 candidates per output is where `jlwpr.init` starts
+            lw = jlwpr.resize(lw, search_size=128)
         start = loop.init(slow.q[0], jnp.zeros(6), lw)
         row = dict(cutoff=cutoff, search=search)
         for run in range(2):  # the first run compiles every size the model grows through
@@ -97,11 +99,11 @@ def main(argv=None) -> int:
         row.update(rfs=np.asarray(jlwpr.num_rfs(lw)).tolist(),
                    refused=np.asarray(lw.n_refused).tolist(),
                    search_size=lw.config.search_size,
-                   refreshes=int(lw.search.n_refresh), full_reads=int(lw.search.n_full))
+                   full_reads=int(lw.search.n_full))
         out[name] = row
         print(f"{name:<22} slow {row['slow']['us_per_step']:7.0f} us/step  fast "
               f"{row['fast']['us_per_step']:7.0f} us/step  RFs {row['rfs']}  search "
-              f"{row['search_size']} ({row['refreshes']} refreshes)", flush=True)
+              f"{row['search_size']} ({row['full_reads']} steps read all slots)", flush=True)
         print("   RMS deg per cycle: slow", np.round(row["slow"]["rms_deg"], 3).tolist(),
               " fast", np.round(row["fast"]["rms_deg"], 3).tolist(), flush=True)
     meta = dict(plant=a.plant, slow=a.slow, fast=a.fast, capacity=a.capacity, **machine())

@@ -325,9 +325,10 @@ def init_lwpr(
     slots per output; `sweeps.protocol.run_stage` (and a sweep, `sweeps.sweep.run_batch`)
     grows the capacity between chunks up to ``settings.capacity``. A run that cannot grow (one
     traced program) allocates the limits first (`jlwpr.at_limits`). The active-set search is
-    off: the paper's learner creates an RF every few control steps, so the search refreshes at
-    most steps and `jlwpr`'s first chunk would switch it off anyway, at the price of one more
-    compilation of the loop (`benchmarks.bench_loop_search`, docs/growth.md).
+    off: at the stops of the slow asterisk the RFs of many strokes meet, most of the index's
+    blocks pass, `jlwpr` would switch it off after a few chunks at the price of more
+    compilations of the loop, and with the prediction's cutoff 0 (every slot read) it saves
+    too little where it is on (`benchmarks.bench_loop_search`, docs/growth.md).
 
     The hyperparameters are the settings' (`lwpr_params`), or ``params`` (e.g. traced under
     ``jax.vmap`` in a sweep; then ``norm_in``/``norm_out`` are not needed).
