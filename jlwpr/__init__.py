@@ -3,9 +3,10 @@
 A faithful, functional re-implementation of the reference LWPR library (Klanke, Vijayakumar,
 Schaal, JMLR 9, 2008; Vijayakumar, D'Souza, Schaal, Neural Computation 17, 2005) with static
 shapes that grow with the model between compiled chunks, an exact search for the active set
-(a box index over the slots) and vmappable hyperparameters. ``jlwpr.lwpr(n_in, n_out, **options)`` and
-``jlwpr.with_prior(learner, prior)`` return a `Learner` of pure functions; `init`, `update`,
-`fit` and `predict` are its plain functions at module level. See ``docs/lwpr_notes.md`` and ``docs/growth.md``.
+(a box index over the slots) and vmappable hyperparameters. ``jlwpr.lwpr(n_in, n_out,
+**options)`` and ``jlwpr.with_prior(learner, prior)`` return a `Learner` of pure functions;
+`init`, `update`, `fit` and `predict` are its plain functions at module level. See
+``docs/lwpr_notes.md`` and ``docs/growth.md``.
 """
 
 from jlwpr._src.grow import at_limits, resize, run_growing

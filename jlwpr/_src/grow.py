@@ -55,9 +55,9 @@ def resize(
     sizes. Sizes only grow, up to the config's limits. ``search_size`` sets the candidates per
     output of the search for the active set (0: every step reads all slots; the result is the
     same, only the cost differs). Switch it off for a ``vmap`` ped run: there both branches of
-    its choice between the candidates and all slots run at every step. ``active_block`` sets the rows per block of the update's
-    active set (`LWPRConfig`; 0: one vectorised update of the whole set, for ``vmap``; the
-    result is the same).
+    its choice between the candidates and all slots run at every step. ``active_block`` sets
+    the rows per block of the update's active set (`LWPRConfig`; 0: one vectorised update of
+    the whole set, for ``vmap``; the result is the same).
 
     Raises:
       ValueError: if a size shrinks or exceeds its limit.

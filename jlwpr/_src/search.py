@@ -137,4 +137,3 @@ def note_rows(cfg: LWPRConfig, search: Search, rows: jax.Array, written: jax.Arr
 def invalidate(search: Search) -> Search:
     """``search`` marked stale (after a write it did not follow): rebuilt at its next use."""
     return search._replace(valid=jnp.zeros((), bool))
-
