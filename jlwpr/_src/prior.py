@@ -80,7 +80,7 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     w_max = w(q_min) (w is decreasing in q). Returns (state', slot, written, b): each output's
     new slot (n_out,), whether it was written, and the new RFs' normalised intercepts b, their
     prediction at x̂ (the RF is centred there: its distance is 0 and its weight 1). The search
-    cache keeps following the store (the new slots join the candidates).
+    index keeps following the store (its boxes widen to hold the new RFs).
     """
     cfg, p = state.config, state.params
     ok = jnp.isfinite(qmin)

@@ -81,8 +81,8 @@ def update_store(
       add: apply the reference's creation rule (static; False when the caller creates RFs
         itself, as the prior learner does: a sample that would create one still prunes
         nothing, and a refusal is the caller's to count).
-      search: the candidate cache (`jlwpr._src.search`); without ``q``, the active set is
-        found among the candidates (exactly) instead of over all slots.
+      search: the box index (`jlwpr._src.search`); without ``q``, the active set is found
+        among its candidates (exactly) instead of over all slots.
 
     Returns:
       (store', ŷ_p, flags, search'): the new store, the (n_out,) a-posteriori predictions
