@@ -15,20 +15,28 @@ from sweeps import trajectory as tr
 from sweeps.closed_loop import LoopConfig, LoopParams, Reference, make_closed_loop
 
 
-@pytest.mark.slow
-def test_growing_loop_equals_loop_at_its_ceiling(monkeypatch):
+def _fast_loop(steps, cutoff=0.0):
+    """The full-prior closed loop on the first ``steps`` of the fast asterisk (native plant):
+    (loop, model, params, reference, the settings' normalisation, trajectory start)."""
     robot = dynamics.puma560()
     model = dynamics.perturb(robot, scale=1.1)
     traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["fast"], 1.0 / 400.0)
-    ref = Reference(traj.q[:300], traj.qd[:300], traj.qdd[:300])
-    norm_in, norm_out = settings.normalisation(traj, np.full(6, 50.0))
-    cfg = settings.Settings(capacity=1024)
-    loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native"))
+    ref = Reference(traj.q[:steps], traj.qd[:steps], traj.qdd[:steps])
+    norm = settings.normalisation(traj, np.full(6, 50.0))
+    loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native",
+                                              cutoff=cutoff))
     params = LoopParams(control.default_gains(model, traj.q[0]))
+    return loop, model, params, ref, norm, traj.q[0]
+
+
+@pytest.mark.slow
+def test_growing_loop_equals_loop_at_its_ceiling(monkeypatch):
+    loop, model, params, ref, (norm_in, norm_out), q0 = _fast_loop(300)
+    cfg = settings.Settings(capacity=1024)
 
     def run(start_capacity):
         monkeypatch.setattr(settings, "LOOP_CAPACITY", start_capacity)
-        s0 = loop.init(traj.q[0], jnp.zeros(6), settings.init_lwpr(cfg, norm_in, norm_out))
+        s0 = loop.init(q0, jnp.zeros(6), settings.init_lwpr(cfg, norm_in, norm_out))
         assert s0.lwpr.config.capacity == start_capacity
         return proto.run_stage(loop, model, params, s0, ref, 1, chunk=100, keep=(0,))
 
@@ -51,21 +59,14 @@ def test_loop_with_search_equals_loop_reading_all_slots(cutoff, monkeypatch):
     creation checks from its candidates, and at cutoff 0.001 the predictions too) against the
     same loop reading every slot: equal RFs, joint logs and leaves (float64, 600 steps of the
     fast asterisk, more RFs than candidates)."""
-    robot = dynamics.puma560()
-    model = dynamics.perturb(robot, scale=1.1)
-    traj, _ = tr.joint_trajectory(robot, tr.SPEEDS["fast"], 1.0 / 400.0)
-    ref = Reference(traj.q[:600], traj.qd[:600], traj.qdd[:600])
-    norm_in, norm_out = settings.normalisation(traj, np.full(6, 50.0))
+    loop, model, params, ref, (norm_in, norm_out), q0 = _fast_loop(600, cutoff)
     cfg = settings.Settings(capacity=1024)
-    loop = make_closed_loop(robot, LoopConfig(controller="lwpr", prior="full", plant="native",
-                                              cutoff=cutoff))
-    params = LoopParams(control.default_gains(model, traj.q[0]))
     monkeypatch.setattr(settings, "LOOP_CAPACITY", 256)
     monkeypatch.setattr(grow, "tune_search", lambda before, after: after)  # keep its size
     lw = settings.init_lwpr(cfg, norm_in, norm_out)
 
     def run(search_size):
-        s0 = loop.init(traj.q[0], jnp.zeros(6), jlwpr.resize(lw, search_size=search_size))
+        s0 = loop.init(q0, jnp.zeros(6), jlwpr.resize(lw, search_size=search_size))
         return proto.run_stage(loop, model, params, s0, ref, 1, chunk=200, keep=(0,))
 
     (a, la), (b, lb) = run(64), run(0)
