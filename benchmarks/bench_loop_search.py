@@ -18,7 +18,7 @@ model with room for ``--capacity`` RFs per output, in three variants:
 It prints and writes (``--out``) per variant the wall time per control step of each stage (of
 a second run from the same start, so without compilation), the RMS joint error (deg) of every
 cycle, the RFs at the end, the search's size at the end and its steps that read all slots
-(over both runs); the first
+(in the second run); the first
 two variants must give the same errors (the search is exact), the third shows what the cutoff
 changes. One XLA thread (``NPROC=1``), float64.
 """

@@ -211,9 +211,9 @@ def _box_test_model(case):
         import dynamics
 
         X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), 3000, seed=4)
+        Y = Y[:, :2]
         s0 = jlwpr.init(18, 2, init_D=25.0, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
-                        norm_out=Y[:, :2].std(0))
-        X, Y = X, Y[:, :2]
+                        norm_out=Y.std(0))
     else:  # the cross function walked around the origin, with full metrics (Gershgorin)
         X, Y = cross_data("A", 5)
         order = np.argsort(np.arctan2(X[:, 1], X[:, 0]))
