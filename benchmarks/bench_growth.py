@@ -3,10 +3,14 @@
 Usage::
 
     python -m benchmarks.bench_growth [--samples 48000] [--outputs 6] [--init-d 0.25]
-                                       [--capacity 1500] [--no-search] [--out FILE.json]
+                                       [--capacity 1500] [--no-search] [--hold-out 11]
+                                       [--out FILE.json]
 
 The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
-init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread.
+init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread,
+trained on the stream without every ``--hold-out``-th sample (11), on which it is tested;
+``--hold-out 0`` trains on every sample (the protocol of issue #13: one ``fit`` over the
+48,000 samples) and reports the nMSE on every 11th one, in-sample.
 ``--init-d`` sets init_D (larger: narrower RFs, more of them), ``--capacity`` the ceiling of
 RFs per output, ``--no-search`` switches the search for the active set off. It
 prints the wall time of the first pass from an empty model (compilations and growth included;
@@ -41,8 +45,12 @@ def main(argv=None) -> dict:
     p.add_argument("--init-d", type=float, default=0.25)
     p.add_argument("--capacity", type=int, default=1500)
     p.add_argument("--no-search", action="store_true")
+    p.add_argument("--hold-out", type=int, default=11,
+                   help="test on every K-th sample, train on the others (0: train on all)")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
+    if args.hold_out < 0 or args.hold_out == 1:
+        p.error(f"--hold-out must be 0 or >= 2, got {args.hold_out}")
     configure(threads=1)
     import jax
     import numpy as np
@@ -54,8 +62,9 @@ def main(argv=None) -> dict:
     X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), args.samples, seed=0)
     Y = Y[:, : args.outputs]
     test = np.zeros(len(X), bool)
-    test[::11] = True
-    Xtr, Ytr = X[~test], Y[~test]
+    test[:: args.hold_out or 11] = True
+    train = ~test if args.hold_out else np.ones(len(X), bool)
+    Xtr, Ytr = X[train], Y[train]
     state = jlwpr.init(18, args.outputs, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     if args.no_search:
@@ -76,6 +85,7 @@ def main(argv=None) -> dict:
         outputs=args.outputs,
         init_D=args.init_d,
         capacity_limit=args.capacity,
+        hold_out=args.hold_out,
         first_pass_s=first,
         first_pass_compile_s=first_compile,
         first_pass_per_s=len(Xtr) / first,
@@ -87,6 +97,7 @@ def main(argv=None) -> dict:
         n_refused=np.asarray(state.n_refused).tolist(),
         n_saturated=np.asarray(state.n_saturated).tolist(),
         test_nmse=nmse.round(4).tolist(),
+        nmse_in_sample=not args.hold_out,
         bytes_per_slot=store_bytes / (args.outputs * state.config.capacity),
         predict_10000_first_s=predict_first,
         predict_10000_again_s=predict_again,
@@ -95,7 +106,7 @@ def main(argv=None) -> dict:
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
           f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling), steady {out['steady_per_s']:.0f}"
           f" samples/s; sizes {out['sizes']}; search {out['search']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
-          f"saturated {out['n_saturated']}; test nMSE {out['test_nmse']}; "
+          f"saturated {out['n_saturated']}; {'in-sample' if not args.hold_out else 'test'} nMSE {out['test_nmse']}; "
           f"{out['bytes_per_slot']:.0f} bytes per slot; predict 10,000 queries: "
           f"{predict_first:.1f} s (with compilation), {predict_again:.1f} s again")
     if args.out:
