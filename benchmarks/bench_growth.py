@@ -4,7 +4,7 @@ Usage::
 
     python -m benchmarks.bench_growth [--samples 48000] [--outputs 6] [--init-d 0.25]
                                        [--capacity 1500] [--no-search] [--hold-out 11]
-                                       [--out FILE.json]
+                                       [--compilation-cache DIR] [--out FILE.json]
 
 The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
 init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread,
@@ -13,7 +13,9 @@ trained on the stream without every ``--hold-out``-th sample (11), on which it i
 ``docs/measurements.md``, "Compilations of `fit` and the stream's hold-out") and reports the
 nMSE on every 11th one, in-sample.
 ``--init-d`` sets init_D (larger: narrower RFs, more of them), ``--capacity`` the ceiling of
-RFs per output, ``--no-search`` switches the search for the active set off. It
+RFs per output, ``--no-search`` switches the search for the active set off,
+``--compilation-cache`` keeps the compiled programs in JAX's persistent cache there (a second
+run reads them back: its first pass shows what is left of the compilation). It
 prints the wall time of the first pass from an empty model (compilations and growth included;
 the seconds spent compiling apart),
 the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
@@ -48,11 +50,13 @@ def main(argv=None) -> dict:
     p.add_argument("--no-search", action="store_true")
     p.add_argument("--hold-out", type=int, default=11,
                    help="test on every K-th sample, train on the others (0: train on all)")
+    p.add_argument("--compilation-cache", default=None, metavar="DIR",
+                   help="JAX's persistent compilation cache in DIR (default: off)")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     if args.hold_out < 0 or args.hold_out == 1:
         p.error(f"--hold-out must be 0 or >= 2, got {args.hold_out}")
-    configure(threads=1)
+    configure(threads=1, compilation_cache=args.compilation_cache)
     import jax
     import numpy as np
 
@@ -64,7 +68,7 @@ def main(argv=None) -> dict:
     Y = Y[:, : args.outputs]
     test = np.zeros(len(X), bool)
     test[:: args.hold_out or 11] = True
-    train = ~test if args.hold_out else np.ones(len(X), bool)
+    train = ~test if args.hold_out else np.ones_like(test)
     Xtr, Ytr = X[train], Y[train]
     state = jlwpr.init(18, args.outputs, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
