@@ -2,8 +2,9 @@
 
 Usage::
 
-    python -m benchmarks.bench_slot_pass [--sizes 1,8,64] [--capacity 1024] [--threads 1]
-                                         [--queries 50] [--out benchmarks/results_slot_pass.json]
+    python -m benchmarks.bench_slot_pass [--sizes 1,8,64] [--capacity 1024] [--active-size 8]
+                                         [--threads 1] [--queries 50]
+                                         [--out benchmarks/results_slot_pass.json]
 
 Every control step of the LWPR controller predicts at x* over all RF slots of its store and
 updates at x (the experiment's learner: 6 outputs x ``--capacity`` slots, by default the
@@ -16,6 +17,8 @@ is timed):
 - ``predict``: `jlwpr.predict` at one input, the pass over every slot's c, D and linear model;
 - ``update``: `jlwpr.update` at one input (its distance pass over every slot's c and D, then
   the work on the active set);
+- ``select``: the update's active set alone (the same distance pass, then the choice of the
+  ``--active-size`` entries per output: the two most active and the others above 0.001);
 - ``stream``: sums over the blocks the prediction reads (c, D, lin), the time to read them.
 
 Per pass it prints µs per configuration and query, ns per slot and the bytes per second it
@@ -38,6 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="1,8,64")
     ap.add_argument("--capacity", type=int, default=None,
                     help="slots per output (default: the closed loop's LOOP_CAPACITY)")
+    ap.add_argument("--active-size", type=int, default=None,
+                    help="active set per output (default: the closed loop's learner's)")
     ap.add_argument("--threads", type=int, default=1, help="XLA intra-op threads (NPROC)")
     ap.add_argument("--queries", type=int, default=50, help="inputs per timed call")
     ap.add_argument("--repeat", type=int, default=10, help="timed calls (the best is kept)")
@@ -51,14 +56,18 @@ def main(argv=None) -> int:
 
     import jlwpr
     from benchmarks.timing import machine, timed
+    from jlwpr._src.active import find_active
     from sweeps.settings import LOOP_CAPACITY, InputError, Settings, init_lwpr
 
     capacity = LOOP_CAPACITY if args.capacity is None else args.capacity
     try:
-        settings = Settings(capacity=capacity)
+        settings = Settings(capacity=capacity, **({} if args.active_size is None
+                                                  else dict(active_size=args.active_size)))
     except InputError as e:
         ap.error(str(e))
-    state = jlwpr.resize(init_lwpr(settings, np.ones(18), np.ones(6)), capacity=capacity)
+    # the active set in one vectorised block, as under vmap (a traced `fit`, docs/growth.md)
+    state = jlwpr.resize(init_lwpr(settings, np.ones(18), np.ones(6)), capacity=capacity,
+                         active_block=0)
     cfg = state.config
     K, N = cfg.capacity, cfg.n_in
     S = cfg.n_out * K
@@ -79,6 +88,8 @@ def main(argv=None) -> int:
     passes = {  # name: (pass at one model, the store blocks it reads over every slot)
         "predict": (lambda st, x: jlwpr.predict(st, x).mean, ("c", "D", "lin")),
         "update": (lambda st, x: jlwpr.update(st, x, y0)[1], ("c", "D")),
+        "select": (lambda st, x: find_active(st.config, st.params, st.store, x, True, None,
+                                             None)[0], ("c", "D")),
         "stream": (lambda st, x: jnp.sum(st.store.c + x[0]) + jnp.sum(st.store.D + x[1])
                    + jnp.sum(st.store.lin + x[2]), ("c", "D", "lin")),
     }
@@ -106,7 +117,8 @@ def main(argv=None) -> int:
             print(f"C={C:3d} {name:<8} {us:8.1f} us/config  {r['ns_per_slot']:6.1f} ns/slot  "
                   f"{r['gb_per_s']:5.1f} GB/s of {nbytes / 1e6:.2f} MB  "
                   f"(compile {t.compile_s:.1f} s)", flush=True)
-    info = dict(capacity=K, slots=S, n_in=N, threads=args.threads, queries=args.queries,
+    info = dict(capacity=K, slots=S, active_size=cfg.top_k, n_in=N, threads=args.threads,
+                queries=args.queries,
                 **machine(), results=results)
     with open(args.out, "w") as f:
         json.dump(info, f, indent=1)

@@ -26,23 +26,19 @@ def _row_cumsum(m: jax.Array) -> jax.Array:
     return c - start[:, None]
 
 
-def first_n(mask: jax.Array, n: int) -> jax.Array:
-    """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
-    (-1 after the last).
-
-    Without a cumsum or a binary search over K (on CPU both cost more than the distances of
-    all slots), and without a matrix product (a library call, or a scalar loop for integers):
-    each row's blocks of 32 entries are packed into one uint32 word, a block's count is the
-    word's popcount, the t-th entry lies in the first block whose running count reaches t, and
-    its bit in the word is found by five popcounts of halving bit ranges. All elementwise, so a
-    small loop around it is still compiled as one function.
-    """
-    O, K = mask.shape
+def _blocks(a: jax.Array, fill: Any) -> jax.Array:
+    """An (O, K) array as (O, ⌈K/32⌉, 32) blocks of consecutive entries, padded with ``fill``."""
+    O, K = a.shape
     nb = -(-K // 32)
-    m = jnp.pad(mask, ((0, 0), (0, nb * 32 - K))).reshape(O, nb, 32).astype(jnp.uint32)
-    word = m[..., 0]
-    for k in range(1, 32):
-        word = word | (m[..., k] << k)
+    return jnp.pad(a, ((0, 0), (0, nb * 32 - K)), constant_values=fill).reshape(O, nb, 32)
+
+
+def _first_n_counted(mask: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+    """`first_n` and the number of set entries of each row, (O,) int32."""
+    bits = jnp.uint32(1) << jnp.arange(32, dtype=jnp.uint32)
+    # one word per block of 32 entries: a sum of distinct powers of two is their OR
+    word = jnp.sum(jnp.where(_blocks(mask, False), bits, jnp.uint32(0)), -1, dtype=jnp.uint32)
+    nb = word.shape[1]
     total = jax.lax.population_count(word).astype(jnp.int32)
     upto = _row_cumsum(total)  # (O, nb) count up to each block's end
     t = jnp.arange(1, n + 1, dtype=jnp.int32)
@@ -55,16 +51,57 @@ def first_n(mask: jax.Array, n: int) -> jax.Array:
             (w >> pos.astype(jnp.uint32)) & jnp.uint32((1 << width) - 1)).astype(jnp.int32)
         past = r > low
         r, pos = jnp.where(past, r - low, r), jnp.where(past, pos + width, pos)
-    return jnp.where(t[None, :] <= upto[:, -1:], blk * 32 + pos, -1)
+    count = upto[:, -1]
+    return jnp.where(t[None, :] <= count[:, None], blk * 32 + pos, -1), count
 
 
-def _first_argmax(w: jax.Array) -> jax.Array:
-    """Index of the first maximum of each row of ``w`` (jnp.argmax without NaNs), as two plain
-    reductions: a variadic (value, index) reduce is emitted as a slow scalar loop on CPU."""
-    K = w.shape[1]
-    m = jnp.max(w, axis=1, keepdims=True)
-    ar = jnp.arange(K, dtype=jnp.int32)
-    return jnp.min(jnp.where(w == m, ar[None, :], K), axis=1).astype(jnp.int32)
+def first_n(mask: jax.Array, n: int) -> jax.Array:
+    """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
+    (-1 after the last).
+
+    Without a cumsum or a binary search over K (on CPU both cost more than the distances of
+    all slots), and without a matrix product (a library call, or a scalar loop for integers):
+    each row's blocks of 32 entries are packed into one uint32 word (one pass over the mask),
+    a block's count is the word's popcount, the t-th entry lies in the first block whose
+    running count reaches t, and its bit in the word is found by five popcounts of halving
+    bit ranges. All elementwise, so a small loop around it is still compiled as one function.
+    """
+    return _first_n_counted(mask, n)[0]
+
+
+def _first_two_argmax(w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The first maximum i₁ of each row of an (O, K) array without NaNs, and the first maximum
+    i₂ of the row with i₁ set to -inf (jnp.argmax twice), with one pass over the row.
+
+    The pass takes the maximum of every block of 32 entries. The first block holding the
+    row's maximum holds i₁; the second maximum is the larger of the other blocks' maxima and
+    i₁'s block's maximum without i₁, and i₂ lies in the first block attaining it (i₁'s block
+    counted without i₁). Inside a block the first position attaining a value is a
+    32-wide reduction. Padding (the row's least value, after the last entry) never comes
+    first, since K ≥ 2 real entries precede it.
+    """
+    s = _blocks(w, jnp.finfo(w.dtype).min)
+    nb = s.shape[1]
+    bmax = jnp.max(s, axis=2)  # (O, nb): the only pass over the row
+    ab, a32 = jnp.arange(nb, dtype=jnp.int32), jnp.arange(32, dtype=jnp.int32)
+
+    def first(mask: jax.Array, n: int, ar: jax.Array) -> jax.Array:
+        return jnp.min(jnp.where(mask, ar, n), axis=1).astype(jnp.int32)
+
+    def block(b: jax.Array) -> jax.Array:
+        return jnp.take_along_axis(s, b[:, None, None], 1)[:, 0]  # (O, 32)
+
+    m1 = jnp.max(bmax, axis=1, keepdims=True)
+    b1 = first(bmax == m1, nb, ab)
+    s1 = block(b1)
+    p1 = first(s1 == m1, 32, a32)
+    s1 = jnp.where(a32[None, :] == p1[:, None], -jnp.inf, s1)
+    bmax2 = jnp.where(ab[None, :] == b1[:, None], jnp.max(s1, axis=1, keepdims=True), bmax)
+    m2 = jnp.max(bmax2, axis=1, keepdims=True)
+    b2 = first(bmax2 == m2, nb, ab)
+    s2 = jnp.where((b2 == b1)[:, None], s1, block(b2))
+    p2 = first(s2 == m2, 32, a32)
+    return b1 * 32 + p1, b2 * 32 + p2
 
 
 def first_free(active: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -81,6 +118,20 @@ def first_free(active: jax.Array) -> tuple[jax.Array, jax.Array]:
     return slot, slot < K
 
 
+def _drop_two(idx: jax.Array, a: jax.Array, b: jax.Array, n: int) -> jax.Array:
+    """The first ``n`` entries of each row of ``idx`` (O, m) without the values a and b (O,)
+    (each at most once in a row), in order."""
+    O, m = idx.shape
+    drop = (idx == a[:, None]) | (idx == b[:, None])
+    ar = jnp.arange(m, dtype=jnp.int32)
+    r1 = jnp.min(jnp.where(drop, ar, m), axis=1, keepdims=True)
+    r2 = jnp.min(jnp.where(drop & (ar > r1), ar, m), axis=1, keepdims=True)
+    pad = jnp.concatenate([idx, jnp.full((O, 2), -1, idx.dtype)], axis=1)
+    j = ar[None, :n]
+    shift = (j >= r1).astype(jnp.int32) + (j + 1 >= r2).astype(jnp.int32)
+    return jnp.take_along_axis(pad, j + shift, 1)
+
+
 def select_active(
     w: jax.Array, size: int, thresh: jax.Array | float
 ) -> tuple[jax.Array, jax.Array]:
@@ -91,6 +142,11 @@ def select_active(
     (`first_n`), then -1 (no slot). If more than ``size`` slots exceed ``thresh``, the ones
     with the highest indices are left out (the caller counts this as saturation).
 
+    Two passes over the row: the block maxima of `_first_two_argmax` and the words of
+    `first_n`, which lists the first ``size`` slots above ``thresh``; the two most active are
+    dropped from that list afterwards (its first ``size`` - 2 other entries are the first
+    ``size`` - 2 slots above ``thresh`` other than those two, wherever the two lie).
+
     Args:
       w: (O, K) activations (no NaNs).
       size: static number of entries A ≥ 2.
@@ -100,15 +156,11 @@ def select_active(
       (idx, n_above): (O, A) int32 slots (-1: none) and (O,) the number of slots with
       w > thresh.
     """
-    K = w.shape[1]
-    ar = jnp.arange(K, dtype=jnp.int32)
-    i_max = _first_argmax(w)
-    is_max = ar[None, :] == i_max[:, None]
-    i_sec = _first_argmax(jnp.where(is_max, -jnp.inf, w))
-    above = w > thresh
-    others = first_n(above & ~is_max & (ar[None, :] != i_sec[:, None]), size - 2)
+    i_max, i_sec = _first_two_argmax(w)
+    above, n_above = _first_n_counted(w > thresh, size)
+    others = _drop_two(above, i_max, i_sec, size - 2)
     idx = jnp.concatenate([i_max[:, None], i_sec[:, None], others], axis=1)
-    return idx, jnp.sum(above, axis=1, dtype=jnp.int32)
+    return idx, n_above
 
 
 def take_entries(a: jax.Array, idx: jax.Array, fill: Any) -> jax.Array:
