@@ -64,7 +64,8 @@ def first_n(mask: jax.Array, n: int) -> jax.Array:
     each row's blocks of 32 entries are packed into one uint32 word (one pass over the mask),
     a block's count is the word's popcount, the t-th entry lies in the first block whose
     running count reaches t, and its bit in the word is found by five popcounts of halving
-    bit ranges. All elementwise, so a small loop around it is still compiled as one function.
+    bit ranges. Elementwise work and plain reductions, no library call, so a small loop around
+    it is still compiled as one function.
     """
     return _first_n_counted(mask, n)[0]
 
