@@ -78,10 +78,10 @@ def _first_two_argmax(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     row's maximum holds i₁; the second maximum is the larger of the other blocks' maxima and
     i₁'s block's maximum without i₁, and i₂ lies in the first block attaining it (i₁'s block
     counted without i₁). Inside a block the first position attaining a value is a
-    32-wide reduction. Padding (the row's least value, after the last entry) never comes
-    first, since K ≥ 2 real entries precede it.
+    32-wide reduction. The padding (-inf, after the last entry) never comes first: it is
+    at most every entry, and of equal values the first wins.
     """
-    s = _blocks(w, jnp.finfo(w.dtype).min)
+    s = _blocks(w, -jnp.inf)
     nb = s.shape[1]
     bmax = jnp.max(s, axis=2)  # (O, nb): the only pass over the row
     ab, a32 = jnp.arange(nb, dtype=jnp.int32), jnp.arange(32, dtype=jnp.int32)

@@ -21,6 +21,16 @@ def first_n_oracle(mask: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def select_oracle(row: np.ndarray, size: int, thresh: float) -> list[int]:
+    """numpy's first maximum, the first maximum without it, then the others above thresh."""
+    i_max = int(np.argmax(row))
+    rest = row.copy()
+    rest[i_max] = -np.inf
+    i_sec = int(np.argmax(rest))
+    others = [k for k in np.flatnonzero(row > thresh) if k not in (i_max, i_sec)]
+    return ([i_max, i_sec] + others + [-1] * size)[:size]
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("density", [0.0, 0.03, 0.5, 1.0])
 def test_first_n_equals_flatnonzero(shape, density):
@@ -40,36 +50,23 @@ def test_select_active_two_most_active_then_the_others_in_slot_order(shape):
     for size in (2, 8, 32):
         idx, n_above = (np.asarray(a) for a in active.select_active(jnp.asarray(w), size, thresh))
         for o, row in enumerate(w):
-            i_max = int(np.argmax(row))  # numpy's argmax: the first maximum
-            rest = row.copy()
-            rest[i_max] = -np.inf
-            i_sec = int(np.argmax(rest))
-            others = [k for k in np.flatnonzero(row > thresh) if k not in (i_max, i_sec)]
-            want = [i_max, i_sec] + others[: size - 2]
-            want += [-1] * (size - len(want))
-            np.testing.assert_array_equal(idx[o], want)
+            np.testing.assert_array_equal(idx[o], select_oracle(row, size, thresh))
             assert n_above[o] == np.sum(row > thresh)
 
 
 @pytest.mark.parametrize("shape", [(3, 2), (2, 33), (4, 100)])
 @pytest.mark.parametrize("live", [0, 1, 2, 5])
-def test_select_active_among_empty_slots(shape, live):
-    """Empty slots score the least float, as `find_active` gives them: with fewer than two
-    live slots the first empty ones fill the first two entries (numpy's argmax), and the
-    padding of the last block of 32 never comes first."""
+@pytest.mark.parametrize("low", [np.finfo(np.float64).min, -np.inf])
+def test_select_active_among_empty_slots(shape, live, low):
+    """Empty slots score the least float (as `find_active` gives them) or -inf: with fewer
+    than two live slots the first empty ones fill the first two entries (numpy's argmax), and
+    the padding of the last block of 32 never comes first."""
     rng = np.random.default_rng(live)
-    low = np.finfo(np.float64).min
     w = np.full(shape, low)
     for o in range(shape[0]):
         at = rng.choice(shape[1], size=min(live, shape[1]), replace=False)
         w[o, at] = -rng.uniform(0, 20, size=len(at))
     idx, n_above = (np.asarray(a) for a in active.select_active(jnp.asarray(w), 4, -13.8))
     for o, row in enumerate(w):
-        i_max = int(np.argmax(row))
-        rest = row.copy()
-        rest[i_max] = -np.inf
-        i_sec = int(np.argmax(rest))
-        others = [k for k in np.flatnonzero(row > -13.8) if k not in (i_max, i_sec)]
-        want = ([i_max, i_sec] + others + [-1] * 4)[:4]
-        np.testing.assert_array_equal(idx[o], want)
+        np.testing.assert_array_equal(idx[o], select_oracle(row, 4, -13.8))
         assert n_above[o] == np.sum(row > -13.8)
