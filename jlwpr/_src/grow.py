@@ -262,9 +262,11 @@ def fit_chunked(
 ) -> tuple[LWPRState, jax.Array]:
     """Feed (X, Y) through ``chunk_fn(state, X_c, Y_c, valid_c)`` in chunks of ``chunk`` rows,
     growing the model between them (`run_growing`). The last chunk is padded to the same length
-    with rows marked invalid (no recompilation)."""
+    with rows marked invalid (no recompilation; ``chunk_fn`` skips them, `update.scan_valid`),
+    and a stream shorter than ``chunk`` runs as one chunk padded to the next power of two, so
+    streams of any length compile at most ⌊log₂(chunk)⌋ + 2 chunk lengths."""
     T = X.shape[0]
-    n = min(chunk, T) if T else 1
+    n = min(chunk, 1 << max(T - 1, 0).bit_length())
     outs = []
     for start in range(0, T, n):
         xs, ys = X[start : start + n], Y[start : start + n]

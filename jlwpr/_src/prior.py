@@ -27,7 +27,7 @@ from .predict import Prediction, predict_one, predict_store, slot_sums, weighted
 from .rf import make_rf
 from .state import LWPRState
 from .store import store_distances
-from .update import update_impl
+from .update import scan_valid, update_impl
 
 Prior = Callable[[jax.Array], jax.Array]
 MODES = ("taylor", "residual")
@@ -242,39 +242,36 @@ def _predict_impl(state, x, cutoff, *, prior, mode, jacobian, conf, search):
                              jnp.where(made, jnp.ones((), w.dtype), w))
 
 
-def _update_impl(state, x, y, valid=True, *, prior, mode, jacobian):
+def _update_impl(state, x, y, *, prior, mode, jacobian):
     cfg = state.config
     x, y = as_sample(cfg, x, y, state.params.w_gen.dtype)
     if prior is None:
-        return update_impl(state, x, y, valid=valid)
+        return update_impl(state, x, y)
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     if mode == "taylor":
         # the creation check and the update both at x̂ when finite (a non-finite sample creates
         # nothing and the update sees x̂ = 0); the creation is this mode's, so the reference's
         # template rule never adds here
         xn = jnp.where(finite, x, 0.0) / state.params.norm_in
-        ok = finite & valid
         if cfg.uses_search:  # the candidates serve the check and then the update's active set
             store = state.store
-            state, qmin = _searched(state, xn, ok, lambda cand: jnp.min(cand.q, axis=1),
+            state, qmin = _searched(state, xn, finite, lambda cand: jnp.min(cand.q, axis=1),
                                     lambda: jnp.min(store_distances(cfg, store, xn), axis=1))
-            state = _create(state, x, xn, qmin, prior, jacobian, allow=ok)[0]
-            return update_impl(state, x, y, add=False, valid=valid)
+            state = _create(state, x, xn, qmin, prior, jacobian, allow=finite)[0]
+            return update_impl(state, x, y, add=False)
         # one distance pass serves the creation check and the update
         q = store_distances(cfg, state.store, xn)
         state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian,
-                                          allow=ok)
+                                          allow=finite)
         q = _at_new(q, slot, written)
-        return update_impl(state, x, y, q, add=False, valid=valid)
+        return update_impl(state, x, y, q, add=False)
     mean = _prior_value(prior, jnp.where(finite, x, 0.0), cfg.n_out)
-    state, yp = update_impl(state, x, y - mean, valid=valid)
+    state, yp = update_impl(state, x, y - mean)
     return state, yp + mean
 
 
 def _fit_chunk_impl(state, X, Y, valid, **static):
-    return jax.lax.scan(
-        lambda s, xyv: _update_impl(s, *xyv[:2], xyv[2], **static), state, (X, Y, valid)
-    )
+    return scan_valid(lambda s, x, y: _update_impl(s, x, y, **static), state, X, Y, valid)
 
 
 _predict = jax.jit(_predict_impl, static_argnames=_STATIC)

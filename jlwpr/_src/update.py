@@ -197,14 +197,11 @@ def update_impl(
     y: Any,
     q: jax.Array | None = None,
     add: bool = True,
-    valid: jax.Array | bool = True,
 ) -> tuple[LWPRState, jax.Array]:
-    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`); where
-    ``valid`` is False (the padding of a chunk) the state is returned unchanged."""
+    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`)."""
     cfg, p = state.config, state.params
     x, y = as_sample(cfg, x, y, p.w_gen.dtype)
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
-    ok = finite & valid
+    ok = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
     use_search = cfg.uses_search and q is None
@@ -216,7 +213,7 @@ def update_impl(
         store=store,
         search=search if use_search else search_lib.invalidate(state.search),
         n_data=state.n_data + ok.astype(i32),
-        n_skipped=state.n_skipped + (~finite & valid).astype(i32),
+        n_skipped=state.n_skipped + (~ok).astype(i32),
         n_refused=state.n_refused + fl.refused.astype(i32),
         n_pruned=state.n_pruned + fl.pruned.astype(i32),
         n_saturated=state.n_saturated + fl.saturated.astype(i32),
@@ -267,7 +264,9 @@ def fit(
     Args:
       state: the model.
       X: (T, n_in) inputs; Y: (T, n_out) targets ((T,) accepted for n_out = 1).
-      chunk: samples per compiled chunk (one compilation per chunk length and size).
+      chunk: samples per compiled chunk (one compilation per chunk length and size; the last
+        chunk is padded, and a shorter stream runs as one chunk padded to the next power of
+        two: the padding rows are skipped).
 
     Returns:
       (state', Yp): the final model and the (T, n_out) a-posteriori predictions.
@@ -281,14 +280,26 @@ def fit(
     return grow.fit_chunked(fit_chunk, state, X, Y, chunk)
 
 
+def scan_valid(step, state: Any, X: jax.Array, Y: jax.Array, valid: jax.Array):
+    """``lax.scan`` of ``step(state, x, y) -> (state', ŷ)`` over the rows of (X, Y); a row not
+    marked ``valid`` (the padding of a stream's last chunk) leaves the state as it is and
+    gives ŷ = 0, by a branch that skips the step's work (a ``cond`` whose predicate is not
+    batched runs one branch, also under ``vmap``)."""
+
+    def body(s, xyv):
+        x, y, v = xyv
+        return jax.lax.cond(v, lambda s: step(s, x, y), lambda s: (s, jnp.zeros_like(y)), s)
+
+    return jax.lax.scan(body, state, (X, Y, valid))
+
+
 @jax.jit
 def fit_chunk(
     state: LWPRState, X: jax.Array, Y: jax.Array, valid: jax.Array
 ) -> tuple[LWPRState, jax.Array]:
-    """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``."""
-    return jax.lax.scan(
-        lambda s, xyv: update_impl(s, xyv[0], xyv[1], valid=xyv[2]), state, (X, Y, valid)
-    )
+    """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``
+    (`scan_valid`)."""
+    return scan_valid(update_impl, state, X, Y, valid)
 
 
 @functools.partial(jax.jit, static_argnames=("output",))

@@ -111,6 +111,18 @@ def test_update_equals_fit(stream):
         np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-9, atol=1e-12)
 
 
+def test_padded_chunk_rows_change_nothing(stream):
+    """The last chunk's padding rows are skipped by a branch (`update.scan_valid`): a stream
+    cut into padded chunks gives the state and predictions of one unpadded chunk, bit for bit
+    (the oracle: the same stream with no padding)."""
+    X, Y = stream
+    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    a, ya = jlwpr.fit(s, X[:300], Y[:300], chunk=128)  # 300 = 128 + 128 + 44 and 84 padding
+    b, yb = jlwpr.fit(s, X[:300], Y[:300], chunk=300)
+    assert ya.shape == (300, 1) and int(a.n_data) == 300 and int(a.n_skipped) == 0
+    assert _leaves_equal(a, b) and np.array_equal(ya, yb)
+
+
 def test_save_load_bit_identical_and_continues(tmp_path, stream):
     X, Y = stream
     s = jlwpr.init(2, 1, capacity=96, **CONFIGS["A"])
@@ -247,6 +259,32 @@ def test_numeric_hyperparameters_do_not_retrace(stream):
         jax.monitoring.unregister_event_duration_listener(listen)
     assert first, "the listener saw no trace of the first fit"
     assert traced == []
+
+
+def test_short_streams_share_a_compiled_chunk(stream):
+    """A stream shorter than a chunk is padded to the next power of two (`grow.fit_chunked`):
+    fits of 70 and 120 samples both run a 128-row chunk, so the second traces nothing (traces
+    counted as in the test above; the capacity 44 is this test's alone, allocated at its limits
+    so that no size grows in between)."""
+    X, Y = stream
+    s = jlwpr.at_limits(jlwpr.init(2, 1, capacity=44, **CONFIGS["B"]))
+    traced = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced.append(kwargs.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        a, ya = jlwpr.fit(s, X[:70], Y[:70])
+        first = list(traced)
+        traced.clear()
+        b, yb = jlwpr.fit(a, X[70:190], Y[70:190])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert first, "the listener saw no trace of the first fit"
+    assert "fit_chunk" not in traced
+    assert ya.shape == (70, 1) and yb.shape == (120, 1) and int(b.n_data) == 190
 
 
 def test_outputs_are_independent(stream):

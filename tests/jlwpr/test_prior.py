@@ -131,6 +131,21 @@ def test_non_finite_samples_create_nothing(full_prior, norm_in):
     assert int(state.n_skipped) == 1
 
 
+def test_padded_chunk_rows_change_nothing(full_prior, norm_in):
+    """As for plain LWPR (`update.scan_valid`): a padded last chunk gives the prior learner's
+    state and predictions of one unpadded chunk, bit for bit."""
+    rng = np.random.default_rng(3)
+    X = np.stack([random_x(rng) for _ in range(40)])
+    Y = np.asarray(jax.vmap(full_prior)(jnp.asarray(X))) * 0.9
+    learner = with_prior(full_prior, norm_in)
+    a, ya = learner.fit(learner.init(), X, Y, chunk=16)  # 40 = 16 + 16 + 8 and 8 padding
+    b, yb = learner.fit(learner.init(), X, Y, chunk=40)
+    assert int(a.n_data) == 40 and np.all(np.asarray(jlwpr.num_rfs(a)) > 0)
+    for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(la), np.asarray(lb))
+    np.testing.assert_array_equal(np.asarray(ya), np.asarray(yb))
+
+
 def test_bad_arguments_raise():
     base = jlwpr.lwpr(18, 6)
     with pytest.raises(ValueError):
