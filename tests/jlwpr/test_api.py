@@ -237,53 +237,52 @@ def test_vmap_over_hyperparameters_equals_separate_runs(stream):
             np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-9, atol=1e-12)
 
 
-def test_numeric_hyperparameters_do_not_retrace(stream):
-    """Traces counted by JAX's public trace events (``jax.monitoring``): the first fit traces
-    (its chunk length is used by no other test), the second, with other numbers, traces nothing."""
-    X, Y = stream
-    a = jlwpr.init(2, 1, capacity=32, w_gen=0.1)
-    b = jlwpr.init(2, 1, capacity=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
+def _traces_of(*calls):
+    """The names of the functions JAX traced during each of ``calls``, counted by its public
+    trace events (``jax.monitoring``): a list per call."""
     traced = []
 
     def listen(event, duration, **kwargs):
         if event == "/jax/core/compile/jaxpr_trace_duration":
             traced.append(kwargs.get("fun_name"))
 
+    out = []
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
-        jlwpr.fit(a, X[:100], Y[:100], chunk=37)
-        first = list(traced)
-        traced.clear()
-        jlwpr.fit(b, X[:100], Y[:100], chunk=37)
+        for call in calls:
+            call()
+            out.append(list(traced))
+            traced.clear()
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+    return out
+
+
+def test_numeric_hyperparameters_do_not_retrace(stream):
+    """The first fit traces (its chunk length is used by no other test), the second, with other
+    numbers, traces nothing."""
+    X, Y = stream
+    a = jlwpr.init(2, 1, capacity=32, w_gen=0.1)
+    b = jlwpr.init(2, 1, capacity=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
+    first, second = _traces_of(lambda: jlwpr.fit(a, X[:100], Y[:100], chunk=37),
+                               lambda: jlwpr.fit(b, X[:100], Y[:100], chunk=37))
     assert first, "the listener saw no trace of the first fit"
-    assert traced == []
+    assert second == []
 
 
 def test_short_streams_share_a_compiled_chunk(stream):
     """A stream shorter than a chunk is padded to the next power of two (`grow.fit_chunked`):
-    fits of 70 and 120 samples both run a 128-row chunk, so the second traces nothing (traces
-    counted as in the test above; the capacity 44 is this test's alone, allocated at its limits
-    so that no size grows in between)."""
+    fits of 70 and 120 samples both run a 128-row chunk, so the second traces no chunk (the
+    capacity 44 is this test's alone, allocated at its limits so that no size grows in
+    between)."""
     X, Y = stream
     s = jlwpr.at_limits(jlwpr.init(2, 1, capacity=44, **CONFIGS["B"]))
-    traced = []
-
-    def listen(event, duration, **kwargs):
-        if event == "/jax/core/compile/jaxpr_trace_duration":
-            traced.append(kwargs.get("fun_name"))
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        a, ya = jlwpr.fit(s, X[:70], Y[:70])
-        first = list(traced)
-        traced.clear()
-        b, yb = jlwpr.fit(a, X[70:190], Y[70:190])
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    assert first, "the listener saw no trace of the first fit"
-    assert "fit_chunk" not in traced
+    out = {}
+    first, second = _traces_of(lambda: out.update(a=jlwpr.fit(s, X[:70], Y[:70])),
+                               lambda: out.update(b=jlwpr.fit(out["a"][0], X[70:190], Y[70:190])))
+    assert "fit_chunk" in first, "the listener saw no trace of the first fit's chunk"
+    assert "fit_chunk" not in second
+    (_, ya), (b, yb) = out["a"], out["b"]
     assert ya.shape == (70, 1) and yb.shape == (120, 1) and int(b.n_data) == 190
 
 
