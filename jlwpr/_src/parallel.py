@@ -106,11 +106,18 @@ def _sharded_fit(devices: tuple[jax.Device, ...]):
     mesh = Mesh(np.asarray(devices), ("outputs",))
     split = NamedSharding(mesh, PartitionSpec("outputs"))
     whole = NamedSharding(mesh, PartitionSpec())
-    return jax.jit(
+    fitted = jax.jit(
         jax.vmap(fit_chunk, in_axes=(0, None, 0, None)),
         in_shardings=(split, whole, split, whole),
         out_shardings=(split, split),
     )
+
+    def run(state, X, Y, valid):
+        # a state resized between chunks holds new arrays, and an empty one (the store's
+        # ``lin`` without the linear cache) is not split: place every leaf on the groups' devices
+        return fitted(jax.device_put(state, split), X, Y, valid)
+
+    return run
 
 
 def groups_for(n_out: int, n_devices: int) -> int:

@@ -27,6 +27,11 @@ def model(n_out=4):
     return jlwpr.init(3, n_out, capacity=24, active_size=8, init_D=4.0, w_gen=0.3)
 
 
+def growing_model():
+    """Narrower RFs and room: in chunks of 100 of `stream`, 64 -> 128 slots, active set 8 -> 32."""
+    return jlwpr.init(3, 4, capacity=128, init_D=16.0, w_gen=0.3)
+
+
 def assert_same(a, b):
     """Same config and model leaves (the search caches are derived: split and merge reset
     them)."""
@@ -99,21 +104,29 @@ def test_invalid_splits_raise():
 
 @pytest.mark.integration
 def test_fit_parallel_on_two_host_devices_equals_fit():
+    """Two host devices, two groups of two outputs: the whole model's RFs, predictions and
+    store, for a model of fixed sizes in one chunk and for one that grows between chunks
+    (a resized state's arrays are placed on the groups' devices again)."""
     X, Y = stream()
-    whole, Yp = jlwpr.fit(model(), X, Y)
+    cases = {"model": 1024, "growing_model": 100}
     code = (
         "import json\n"
         "from dynamics.runtime import configure; configure()\n"
         "import jax, numpy as np\n"
         "assert jax.device_count() == 2, jax.devices()\n"
         "import jlwpr\n"
-        "from tests.jlwpr.test_parallel import model, stream\n"
-        "X, Y = stream()\n"
-        "s, Yp = jlwpr.fit_parallel(model(), X, Y)\n"
-        "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"
-        "                      n=np.asarray(jlwpr.num_rfs(s)).tolist())))\n"
+        "from tests.jlwpr import test_parallel as T\n"
+        "X, Y = T.stream()\n"
+        "out = {}\n"
+        f"for name, chunk in {cases!r}.items():\n"
+        "    s, Yp = jlwpr.fit_parallel(getattr(T, name)(), X, Y, chunk=chunk)\n"
+        "    out[name] = dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"
+        "                     n=np.asarray(jlwpr.num_rfs(s)).tolist())\n"
+        "print(json.dumps(out))\n"
     )
     got = json.loads(run_python(code, xla_flags="--xla_force_host_platform_device_count=2"))
-    np.testing.assert_array_equal(got["n"], jlwpr.num_rfs(whole))
-    np.testing.assert_allclose(got["Yp"], Yp, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(got["f"], whole.store.f, rtol=1e-12, atol=1e-12)
+    for name, chunk in cases.items():
+        whole, Yp = jlwpr.fit(globals()[name](), X, Y, chunk=chunk)
+        np.testing.assert_array_equal(got[name]["n"], jlwpr.num_rfs(whole))
+        np.testing.assert_allclose(got[name]["Yp"], Yp, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got[name]["f"], whole.store.f, rtol=1e-12, atol=1e-12)
