@@ -2,10 +2,10 @@
 
 Each output has its own RF set and its own update, so a model of O outputs is exactly G models of
 O/G outputs each. `split_outputs` stacks the G models on a leading axis, `merge_outputs` undoes
-it, and `fit_parallel` runs ``jit(vmap(fit))`` over the groups with the group axis sharded over
-devices (a 1-D mesh and `NamedSharding`): on a CPU split into host devices
-(``--xla_force_host_platform_device_count``, `dynamics.runtime.host_devices`) every core learns
-its share of the outputs.
+it, and `fit_parallel` runs each group's chunks on its own device (`jax.shard_map` over a 1-D
+mesh of the group axis; each device runs the unbatched update of `fit`): on a CPU split into
+host devices (``--xla_force_host_platform_device_count``, `dynamics.runtime.host_devices`)
+every core learns its share of the outputs.
 
 The split model learns what the whole one does. A sample with a non-finite entry in x or in any
 output's y is skipped by the whole model; `fit_parallel` therefore marks such a sample's x
@@ -103,14 +103,22 @@ def merge_outputs(stacked: LWPRState) -> LWPRState:
 
 @functools.cache
 def _sharded_fit(devices: tuple[jax.Device, ...]):
+    """``fit_chunk`` of each group on its own device: a `jax.shard_map` over the group axis,
+    in which every device runs the unbatched chunk on its one group (a ``vmap`` over the
+    groups would turn the update's branches and its loop over active blocks into selects and
+    runs of the longest group's trips)."""
     mesh = Mesh(np.asarray(devices), ("outputs",))
     split = NamedSharding(mesh, PartitionSpec("outputs"))
-    whole = NamedSharding(mesh, PartitionSpec())
-    fitted = jax.jit(
-        jax.vmap(fit_chunk, in_axes=(0, None, 0, None)),
-        in_shardings=(split, whole, split, whole),
-        out_shardings=(split, split),
-    )
+    g, whole = PartitionSpec("outputs"), PartitionSpec()
+
+    def local(state, X, Y, valid):  # this device's block: one group, on a leading axis of 1
+        out, yp = fit_chunk(jax.tree_util.tree_map(lambda a: a[0], state), X, Y[0], valid)
+        return jax.tree_util.tree_map(lambda a: a[None], (out, yp))
+
+    # no collectives: each device's result is its own (``check_vma`` would ask the update's
+    # branches to mark every constant as varying over devices)
+    fitted = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(g, whole, g, whole),
+                                   out_specs=(g, g), check_vma=False))
 
     def run(state, X, Y, valid):
         # a state resized between chunks holds new arrays, and an empty one (the store's
