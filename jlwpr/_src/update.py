@@ -259,7 +259,8 @@ def fit(
     allocated at those limits. Inside ``jit`` or ``vmap`` sizes cannot change: the model is
     resized to its limits (`grow.at_limits`) and run as one scan, its active set updated as
     one vectorised block (``active_block=0``: a loop over blocks would select the whole store
-    at every trip under ``vmap``).
+    at every trip under ``vmap``); the model returned keeps its own ``active_block``, so an
+    eager update after a jitted `fit` takes its blocks again.
 
     Args:
       state: the model.
@@ -273,8 +274,10 @@ def fit(
     """
     X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
     if grow.is_traced(state, X, Y):  # perhaps under vmap: the active set in one update
+        block = state.config.active_block
         state = grow.resize(grow.at_limits(state), active_block=0)
-        return fit_chunk(state, X, Y, jnp.ones(X.shape[0], bool))
+        state, Yp = fit_chunk(state, X, Y, jnp.ones(X.shape[0], bool))
+        return grow.resize(state, active_block=block), Yp  # how it ran, not what it is
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     return grow.fit_chunked(fit_chunk, state, X, Y, chunk)

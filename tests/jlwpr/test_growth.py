@@ -79,12 +79,14 @@ def test_withheld_directions_are_counted(stream4):
 
 def test_traced_fit_runs_at_its_limits_and_counts():
     """Inside jit a model cannot grow: it runs at its limits, and with no capacity limit at its
-    allocation, counting the refusals (nothing silent)."""
+    allocation, counting the refusals (nothing silent). It updates the whole active set at
+    once, and the model it returns keeps its blocks for the eager updates after it."""
     X, Y = cross_data("B", 1)
     X, Y = X[:1500], Y[:1500]
     s0 = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
     traced, _ = jax.jit(jlwpr.fit)(s0, X, Y)
     assert traced.config.capacity == 96
+    assert traced.config.active_block == s0.config.active_block == 8
     _assert_states_equal(traced, jlwpr.fit(s0, X, Y)[0])
     unlimited = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0})
     small, _ = jax.jit(jlwpr.fit)(unlimited, X, Y)
