@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -126,14 +126,6 @@ def at_limits(state: LWPRState) -> LWPRState:
     return resize(state, capacity=K, max_reg=R, active_size=int(A))
 
 
-def headroom(state: LWPRState) -> LWPRState:
-    """``state`` with its capacity doubled (within the limit) while any output is fuller than
-    ``FILL``: fewer chunks to run twice."""
-    cfg = state.config
-    K = _room_for(cfg, int(_live(state).max()), cfg.capacity)
-    return state if K == cfg.capacity else resize(state, capacity=K)
-
-
 def _host(a: Any) -> np.ndarray:
     """``a`` as a numpy array on this process, gathered from every process when it is sharded
     over several (a sweep run with ``jax.distributed``; every process must call this)."""
@@ -144,11 +136,38 @@ def _host(a: Any) -> np.ndarray:
     return np.asarray(a)
 
 
-def _live(state: LWPRState) -> np.ndarray:
-    """Live RFs per output, (batch..., n_out) flattened to (-1, n_out)."""
+class Gauges(NamedTuple):
+    """What growth decides on, read from a state in one compiled call (`gauges`)."""
+
+    live: np.ndarray  #: (models·n_out,) live RFs of each output of each model in the batch
+    refused: np.ndarray  #: (models·n_out,) ``n_refused``
+    counters: np.ndarray  #: (3,) the overflow counters (refused, saturated, capped), summed
+    steps: int  #: accepted samples (``n_data``), summed over the batch
+    full: int  #: the search's steps that read all slots (``n_full``), summed
+
+
+@jax.jit
+def _gauge_array(state: LWPRState) -> jax.Array:
+    """(batch..., n_out, 6) int32: live RFs, refused, saturated, capped, n_data, n_full (the
+    last two the same for every output); batch axes first, so a sharded batch stays so."""
     cfg = state.config
-    active = _host(state.store.i[..., fields(cfg).active.offset])
-    return active.reshape(-1, cfg.n_out, cfg.capacity).sum(-1)
+    active = state.store.i[..., fields(cfg).active.offset]
+    live = jnp.sum(active.reshape(active.shape[:-1] + (cfg.n_out, cfg.capacity)), -1)
+    each = jnp.broadcast_to(jnp.stack([state.n_data, state.search.n_full], -1)[..., None, :],
+                            live.shape + (2,))
+    cols = [live] + [getattr(state, k) for k in _COUNTERS]
+    return jnp.concatenate([jnp.stack(cols, -1).astype(jnp.int32),
+                            each.astype(jnp.int32)], -1)
+
+
+def gauges(state: LWPRState) -> Gauges:
+    """`Gauges` of ``state``: one compiled call and one transfer, where reading the counters
+    and the live slots leaf by leaf dispatched a dozen small operations (most of an eager
+    `update`'s time)."""
+    a = _host(_gauge_array(state)).reshape(-1, state.config.n_out, 6)
+    return Gauges(live=a[..., 0].reshape(-1), refused=a[..., 1].reshape(-1),
+                  counters=a[..., 1:4].sum((0, 1)), steps=int(a[:, 0, 4].sum()),
+                  full=int(a[:, 0, 5].sum()))
 
 
 def _room_for(cfg, need: int, K: int) -> int:
@@ -158,18 +177,6 @@ def _room_for(cfg, need: int, K: int) -> int:
     while need > FILL * K and K < K_lim:
         K = int(min(2 * K, K_lim))
     return K
-
-
-def capacity_need(before: LWPRState, after: LWPRState) -> int:
-    """The RFs the fullest output of a chunk would have held with room: its live RFs after the
-    chunk plus the creations it refused (an estimate: a refused RF also changes what follows)."""
-    refused = _host(after.n_refused) - _host(before.n_refused)
-    return int((_live(after) + refused.reshape(-1, after.config.n_out)).max())
-
-
-def counters(state: LWPRState) -> np.ndarray:
-    """The overflow counters (refused, saturated, capped) summed over batch and outputs."""
-    return np.array([int(np.sum(_host(getattr(state, k)))) for k in _COUNTERS])
 
 
 def next_sizes(cfg, before: np.ndarray, after: np.ndarray, need: int = 0) -> dict[str, int]:
@@ -201,23 +208,31 @@ def run_growing(
     """``run(carry)`` (one compiled chunk) on a model that grows until the chunk fits.
 
     ``get``/``put`` read and replace the `LWPRState` inside ``carry`` (e.g. a closed loop's
-    state). Before the chunk the capacity gets headroom (`headroom`); if the chunk overflowed a
-    size below its ceiling, the chunk is run again from ``carry`` resized (`next_sizes`), so
-    the result is that of a model at its ceilings.
+    state). Before the chunk the capacity doubles (within the limit) while any output is fuller
+    than `FILL`; if the chunk overflowed a size below its ceiling, the chunk is run again from
+    ``carry`` resized (`next_sizes`), so the result is that of a model at its ceilings. The
+    capacity the rerun needs is the fullest output's live RFs after the chunk plus the creations
+    it refused (an estimate: a refused RF also changes what follows).
     """
-    carry = put(carry, headroom(get(carry)))
-    before = counters(get(carry))
+    before = gauges(get(carry))
+    cfg = get(carry).config
+    K = _room_for(cfg, int(before.live.max(initial=0)), cfg.capacity)
+    if K != cfg.capacity:
+        carry = put(carry, resize(get(carry), capacity=K))
     while True:
         out_carry, out = run(carry)
-        sizes = next_sizes(get(carry).config, before, counters(get(out_carry)),
-                           capacity_need(get(carry), get(out_carry)))
+        after = gauges(get(out_carry))
+        need = int((after.live + after.refused - before.refused).max(initial=0))
+        sizes = next_sizes(get(carry).config, before.counters, after.counters, need)
         if not sizes:
-            return put(out_carry, tune_search(get(carry), get(out_carry))), out
+            steps, full = after.steps - before.steps, after.full - before.full
+            return put(out_carry, tune_search(get(out_carry), steps, full)), out
         carry = put(carry, resize(get(carry), **sizes))
 
 
-def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
-    """``after`` with its update's search sized to the chunk it ran (no result changes).
+def tune_search(after: LWPRState, steps: int, full: int) -> LWPRState:
+    """``after`` with its update's search sized to the chunk it ran, ``steps`` accepted samples
+    of which ``full`` read all slots (no result changes).
 
     Where more than 1/`FULL_SHARE` of the steps had to read all slots (more blocks near the
     query than the candidates hold), the candidates double while they stay within half the
@@ -226,11 +241,7 @@ def tune_search(before: LWPRState, after: LWPRState) -> LWPRState:
     search is switched off.
     """
     cfg = after.config
-    if not cfg.uses_search:
-        return after
-    steps = int(np.sum(_host(after.n_data)) - np.sum(_host(before.n_data)))
-    full = int(np.sum(_host(after.search.n_full)) - np.sum(_host(before.search.n_full)))
-    if steps <= 64 or full <= steps // FULL_SHARE:
+    if not cfg.uses_search or steps <= 64 or full <= steps // FULL_SHARE:
         return after
     size = 2 * cfg.search_size
     if 2 * size <= cfg.capacity:
