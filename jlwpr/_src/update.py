@@ -239,7 +239,7 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
       (state', yp): the new model and the a-posteriori prediction (n_out,) made during the
       update (docs/algorithm.md §3.4: only updated, trustworthy RFs; 0 if there are none).
     """
-    as_sample(state.config, x, y, state.params.w_gen.dtype)  # raise before tracing
+    x, y = as_sample(state.config, x, y, state.params.w_gen.dtype)  # raise before tracing
     if grow.is_traced(state, x, y):
         return _update(state, x, y)
     return grow.run_growing(lambda s: _update(s, x, y), state)
