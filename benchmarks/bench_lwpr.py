@@ -8,9 +8,11 @@ Usage::
 
 The CPU is split into ``--cpu-devices`` host devices (default: one per core); the single-model
 figures run on the first, and the six outputs are also fitted split over all of them
-(`jlwpr.fit_parallel`). Prints the figures and writes them as JSON. Compile time is measured
-separately from run time (`benchmarks.timing`: every timed call is preceded by a first call of
-the same shapes, or compiled ahead of time).
+(`jlwpr.fit_parallel`). `fit` runs as a user calls it (eager: the model grows between compiled
+chunks, the sizes given are ceilings); its figures are those of a second call on the same stream
+(the first call's seconds and the part of them spent compiling are reported apart), and one
+six-output figure is `fit` under `jax.jit` (one scan at the ceilings). Prints the figures and
+writes them as JSON (`benchmarks.timing`: compile time apart from run time).
 """
 
 from __future__ import annotations
@@ -139,7 +141,8 @@ def bench_puma(
         init_D=0.25, init_alpha=250.0, w_gen=0.1, norm_in=norm_in, linear_cache=linear_cache
     )
 
-    # six outputs in one model
+    # six outputs in one model: `fit` as a user calls it (eager, growing between compiled
+    # chunks); the first call's compilations apart, then a second call of the same stream
     s6 = jlwpr.init(
         18,
         6,
@@ -151,16 +154,22 @@ def bench_puma(
         **hyper,
     )
     Xj, Yj = jnp.asarray(Xtr, F32), jnp.asarray(Ytr, F32)
-    c, out["fit6_compile_s"] = compiled(jlwpr.fit, s6, Xj, Yj)
-    run = timed(c, s6, Xj, Yj, repeat=0)  # one call, timed
-    s6f, t6 = run.result[0], run.first_s
-    out["fit6_samples_per_s"] = n_train / t6
+    run = timed(jlwpr.fit, s6, Xj, Yj, repeat=1)
+    s6f = run.result[0]
+    out["fit6_first_s"], out["fit6_compile_s"] = run.first_s, run.compile_s
+    out["fit6_samples_per_s"] = n_train / run.steady_s
     P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, F32)).mean, np.float64)
     out["nmse_per_output"] = (np.mean((P - Yte) ** 2, 0) / np.var(Yte, 0)).tolist()
     out["n_rfs_per_output"] = np.asarray(jlwpr.num_rfs(s6f)).tolist()
     out["n_refused"] = np.asarray(s6f.n_refused).tolist()
     out["n_saturated"] = np.asarray(s6f.n_saturated).tolist()
     out["n_reg_mean"] = float(np.asarray(s6f.rfs.n_reg)[np.asarray(s6f.rfs.active)].mean())
+    out["sizes"] = {k: getattr(s6f.config, k)
+                    for k in ("capacity", "max_reg", "active_size", "search_size")}
+    # the same under jit: one scan at the ceilings, the active set in one block (what a
+    # vmapped run does)
+    c, out["fit6_jit_compile_s"] = compiled(jlwpr.fit, s6, Xj, Yj)
+    out["fit6_jit_samples_per_s"] = n_train / timed(c, s6, Xj, Yj, repeat=0).first_s
     pf = jax.jit(lambda s, x: jlwpr.predict(s, x).mean)
     Xte_j = jnp.asarray(Xte, F32)
     tp = timed(pf, s6f, Xte_j, repeat=2).steady_s
@@ -169,12 +178,13 @@ def bench_puma(
         par = timed(jlwpr.fit_parallel, s6, Xj, Yj, repeat=1)
         sp, tpar = par.result[0], par.steady_s
         out["fit6_parallel_devices"] = jlwpr.groups_for(6, jax.device_count())
+        out["fit6_parallel_first_s"] = par.first_s
         out["fit6_parallel_compile_s"] = par.compile_s
         out["fit6_parallel_samples_per_s"] = n_train / tpar
         Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, F32)).mean, np.float64)
         out["fit6_parallel_max_abs_diff"] = float(np.max(np.abs(Pp - P)))
 
-    # one output (joint 1), the target of ≥ 20k updates/s at ≈ 500 RFs
+    # one output (joint 1), the target of >= 30,000 updates/s at ~700 RFs
     s1 = jlwpr.init(
         18,
         1,
@@ -186,28 +196,31 @@ def bench_puma(
         **hyper,
     )
     Y1 = Yj[:, :1]
-    c1, out["fit1_compile_s"] = compiled(jlwpr.fit, s1, Xj, Y1)
-    run = timed(c1, s1, Xj, Y1, repeat=0)  # one call, timed
+    run = timed(jlwpr.fit, s1, Xj, Y1, repeat=1)
     s1f = run.result[0]
-    out["fit1_updates_per_s"] = n_train / run.first_s
+    out["fit1_first_s"], out["fit1_compile_s"] = run.first_s, run.compile_s
+    out["fit1_updates_per_s"] = n_train / run.steady_s
     out["fit1_n_rfs"] = int(jlwpr.num_rfs(s1f)[0])
-    # steady state: re-feed the last 5000 samples to the trained model
+    # steady state: the last 5000 samples again, to the trained model (its first call compiles
+    # what the trained sizes need; the fastest of three after it)
     m = min(5000, n_train)
-    tr = timed(jlwpr.fit, s1f, Xj[-m:], Y1[-m:], repeat=1).steady_s
+    tr = timed(jlwpr.fit, s1f, Xj[-m:], Y1[-m:], repeat=3).steady_s
     out["fit1_steady_updates_per_s"] = m / tr
     tp1 = timed(pf, s1f, Xte_j, repeat=2).steady_s
     out["predict1_per_s_batched"] = len(Xte) / tp1
 
-    # per-call update / predict (python loop over jitted calls)
+    # per-call update / predict (a Python loop over the eager calls, one sample each, given
+    # as a controller has it: a row of a host array)
     k = 200 if quick else 1000
+    Xh, Y1h, Xte_h = np.asarray(Xj), np.asarray(Y1), np.asarray(Xte_j)
 
     def updates(s):
         for i in range(k):
-            s, _ = jlwpr.update(s, Xj[i], Y1[i])
+            s, _ = jlwpr.update(s, Xh[i], Y1h[i])
         return s
 
     def predictions(s):
-        return [jlwpr.predict(s, Xte_j[i]).mean for i in range(k)]
+        return [jlwpr.predict(s, Xte_h[i]).mean for i in range(k)]
 
     out["update1_per_call_per_s"] = k / timed(updates, s1f, repeat=1).steady_s
     out["predict1_per_call_per_s"] = k / timed(predictions, s1f, repeat=1).steady_s
