@@ -261,7 +261,7 @@ def bench_puma(
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes (about a minute)")
+    ap.add_argument("--quick", action="store_true", help="small sizes (10,000 Puma samples; most of the time compiles)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results_lwpr.json"))
     ap.add_argument("--n-train", type=int, default=None)
     ap.add_argument("--capacity", type=int, default=1024)
