@@ -77,9 +77,12 @@ def main(argv=None) -> dict:
     p.add_argument("--conf", action="store_true", help="with the confidence bounds")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
-    batches = [int(b) for b in args.batches.split(",")]
+    try:
+        batches = [int(b) for b in args.batches.split(",")]
+    except ValueError:
+        batches = []
     if not batches or min(batches) < 1:
-        p.error(f"--batches must list positive sizes, got {args.batches!r}")
+        p.error(f"--batches must list positive integers, got {args.batches!r}")
     configure(threads=1)
     import jax
     import numpy as np
@@ -93,7 +96,7 @@ def main(argv=None) -> dict:
     state = jlwpr.init(18, 1, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     t = time.perf_counter()
-    state, _ = jlwpr.fit(state, X, Y)
+    state, _ = jax.block_until_ready(jlwpr.fit(state, X, Y))
     fit_s = time.perf_counter() - t
     n_rfs = int(jlwpr.num_rfs(state)[0])
     store_bytes = sum(a.nbytes for a in jax.tree_util.tree_leaves(state.store))
