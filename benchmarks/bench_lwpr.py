@@ -3,15 +3,17 @@ Puma 560 inverse-dynamics stream (time-ordered sum-of-sines joint trajectories).
 
 Usage::
 
-    python -m benchmarks.bench_lwpr [--quick] [--cpu-devices N] [--linear-cache]
-                                    [--out benchmarks/results_lwpr.json]
+    python -m benchmarks.bench_lwpr [--quick] [--cpu-devices N] [--linear-cache] [--dtype float64]
+                                    [--default-sizes] [--out benchmarks/results_lwpr.json]
 
 The CPU is split into ``--cpu-devices`` host devices (default: one per core); the single-model
 figures run on the first, and the six outputs are also fitted split over all of them
 (`jlwpr.fit_parallel`). `fit` runs as a user calls it (eager: the model grows between compiled
 chunks, the sizes given are ceilings); its figures are those of a second call on the same stream
 (the first call's seconds and the part of them spent compiling are reported apart), and one
-six-output figure is `fit` under `jax.jit` (one scan at the ceilings). Prints the figures and
+six-output figure is `fit` under `jax.jit` (one scan at the ceilings). ``--default-sizes``
+drops the ceilings (the library's defaults: the model grows as it needs, no `jit` figure) and
+``--dtype`` sets the learners' dtype (float32 by default). Prints the figures and
 writes them as JSON (`benchmarks.timing`: compile time apart from run time).
 """
 
@@ -50,7 +52,7 @@ import jax.numpy as jnp  # noqa: E402
 import jlwpr  # noqa: E402
 from benchmarks.timing import compiled, machine, timed  # noqa: E402
 
-F32 = jnp.float32
+DTYPE = jnp.float32  #: the learners' dtype (``--dtype``)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -88,18 +90,18 @@ def bench_cross(quick: bool):
     YT = cross(G)
     res = dict(nmse=[], n_rfs=[])
     s0 = jlwpr.init(
-        2, 1, capacity=128, active_size=16, dtype=F32, init_D=50.0, init_alpha=250.0, w_gen=0.2
+        2, 1, capacity=128, active_size=16, dtype=DTYPE, init_D=50.0, init_alpha=250.0, w_gen=0.2
     )
     for sd in seeds:
         rng = np.random.default_rng(sd)
         X = rng.uniform(-1, 1, (20000, 2))
         Y = cross(X) + rng.uniform(-0.05, 0.05, 20000)
-        fit = timed(jlwpr.fit, s0, jnp.asarray(X, F32), jnp.asarray(Y, F32), repeat=1)
+        fit = timed(jlwpr.fit, s0, jnp.asarray(X, DTYPE), jnp.asarray(Y, DTYPE), repeat=1)
         s, t = fit.result[0], fit.steady_s
-        pred = timed(lambda s, G: jlwpr.predict(s, G).mean, s, jnp.asarray(G, F32), repeat=3)
+        pred = timed(lambda s, G: jlwpr.predict(s, G).mean, s, jnp.asarray(G, DTYPE), repeat=3)
         p, pt = pred.result, pred.steady_s
         pct = timed(
-            lambda s, G: jlwpr.predict(s, G, conf=True), s, jnp.asarray(G, F32), repeat=3
+            lambda s, G: jlwpr.predict(s, G, conf=True), s, jnp.asarray(G, DTYPE), repeat=3
         ).steady_s
         res["nmse"].append(float(np.mean((YT - np.asarray(p)[:, 0]) ** 2) / np.var(YT)))
         res["n_rfs"].append(int(jlwpr.num_rfs(s)[0]))
@@ -135,7 +137,7 @@ def bench_puma(
         linear_cache=linear_cache,
         init_D=0.25,
         w_gen=0.1,
-        dtype="float32",
+        dtype=jnp.dtype(DTYPE).name,
     )
     hyper = dict(
         init_D=0.25, init_alpha=250.0, w_gen=0.1, norm_in=norm_in, linear_cache=linear_cache
@@ -149,29 +151,30 @@ def bench_puma(
         capacity=capacity,
         max_reg=max_reg,
         active_size=active_size,
-        dtype=F32,
+        dtype=DTYPE,
         norm_out=norm_out,
         **hyper,
     )
-    Xj, Yj = jnp.asarray(Xtr, F32), jnp.asarray(Ytr, F32)
+    Xj, Yj = jnp.asarray(Xtr, DTYPE), jnp.asarray(Ytr, DTYPE)
     run = timed(jlwpr.fit, s6, Xj, Yj, repeat=1)
     s6f = run.result[0]
     out["fit6_first_s"], out["fit6_compile_s"] = run.first_s, run.compile_s
     out["fit6_samples_per_s"] = n_train / run.steady_s
-    P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, F32)).mean, np.float64)
+    P = np.asarray(jlwpr.predict(s6f, jnp.asarray(Xte, DTYPE)).mean, np.float64)
     out["nmse_per_output"] = (np.mean((P - Yte) ** 2, 0) / np.var(Yte, 0)).tolist()
     out["n_rfs_per_output"] = np.asarray(jlwpr.num_rfs(s6f)).tolist()
     out["n_refused"] = np.asarray(s6f.n_refused).tolist()
     out["n_saturated"] = np.asarray(s6f.n_saturated).tolist()
+    out["n_capped"] = np.asarray(s6f.n_capped).tolist()
     out["n_reg_mean"] = float(np.asarray(s6f.rfs.n_reg)[np.asarray(s6f.rfs.active)].mean())
     out["sizes"] = {k: getattr(s6f.config, k)
                     for k in ("capacity", "max_reg", "active_size", "search_size")}
-    # the same under jit: one scan at the ceilings, the active set in one block (what a
-    # vmapped run does)
-    c, out["fit6_jit_compile_s"] = compiled(jlwpr.fit, s6, Xj, Yj)
-    out["fit6_jit_samples_per_s"] = n_train / timed(c, s6, Xj, Yj, repeat=0).first_s
+    if capacity is not None:  # the same under jit: one scan at the ceilings, the active set
+        # in one block (what a vmapped run does)
+        c, out["fit6_jit_compile_s"] = compiled(jlwpr.fit, s6, Xj, Yj)
+        out["fit6_jit_samples_per_s"] = n_train / timed(c, s6, Xj, Yj, repeat=0).first_s
     pf = jax.jit(lambda s, x: jlwpr.predict(s, x).mean)
-    Xte_j = jnp.asarray(Xte, F32)
+    Xte_j = jnp.asarray(Xte, DTYPE)
     tp = timed(pf, s6f, Xte_j, repeat=2).steady_s
     out["predict6_per_s_batched"] = len(Xte) / tp
     if jax.device_count() > 1:  # the six outputs split over the host devices, one group each
@@ -181,7 +184,7 @@ def bench_puma(
         out["fit6_parallel_first_s"] = par.first_s
         out["fit6_parallel_compile_s"] = par.compile_s
         out["fit6_parallel_samples_per_s"] = n_train / tpar
-        Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, F32)).mean, np.float64)
+        Pp = np.asarray(jlwpr.predict(sp, jnp.asarray(Xte, DTYPE)).mean, np.float64)
         out["fit6_parallel_max_abs_diff"] = float(np.max(np.abs(Pp - P)))
 
     # one output (joint 1), the target of >= 30,000 updates/s at ~700 RFs
@@ -191,7 +194,7 @@ def bench_puma(
         capacity=capacity,
         max_reg=max_reg,
         active_size=active_size,
-        dtype=F32,
+        dtype=DTYPE,
         norm_out=norm_out[:1],
         **hyper,
     )
@@ -201,6 +204,8 @@ def bench_puma(
     out["fit1_first_s"], out["fit1_compile_s"] = run.first_s, run.compile_s
     out["fit1_updates_per_s"] = n_train / run.steady_s
     out["fit1_n_rfs"] = int(jlwpr.num_rfs(s1f)[0])
+    out["fit1_sizes"] = {k: getattr(s1f.config, k) for k in ("capacity", "max_reg", "active_size")}
+    out["fit1_saturated_capped"] = [int(s1f.n_saturated[0]), int(s1f.n_capped[0])]
     # steady state: the last 5000 samples again, to the trained model (its first call compiles
     # what the trained sizes need; the fastest of three after it)
     m = min(5000, n_train)
@@ -227,12 +232,14 @@ def bench_puma(
 
     # vmapped learners (one output each, different init_D), shorter stream
     mv = 2000
+    # under jit a model keeps its sizes: the ceilings (4 directions, 32 active by default)
+    reg_v, act_v = max_reg or 4, active_size or 32
     for B in (8, 64):
         ps = [
             jlwpr.make_params(
                 18,
                 1,
-                dtype=F32,
+                dtype=DTYPE,
                 init_D=0.25 * (1 + 0.05 * i),
                 init_alpha=250.0,
                 w_gen=0.1,
@@ -245,9 +252,7 @@ def bench_puma(
         cap_v = 256
 
         def run(p, X=Xj[:mv], Y=Y1[:mv], cap_v=cap_v):
-            st = jlwpr.init(
-                18, 1, capacity=cap_v, max_reg=max_reg, active_size=active_size, params=p
-            )
+            st = jlwpr.init(18, 1, capacity=cap_v, max_reg=reg_v, active_size=act_v, params=p)
             return jlwpr.fit(st, X, Y)
 
         fv = jax.jit(jax.vmap(run))
@@ -271,6 +276,11 @@ def main(argv=None):
     ap.add_argument("--linear-cache", action="store_true",
                     help="the 18-D models with init(linear_cache=True)")
     ap.add_argument("--skip-puma", action="store_true")
+    ap.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                    help="the learners' dtype (the dynamics are float64 either way)")
+    ap.add_argument("--default-sizes", action="store_true",
+                    help="no size ceilings (the library's defaults) instead of --capacity, "
+                         "--max-reg, --active-size")
     ap.add_argument(
         "--prior", action="store_true", help="also the prior-knowledge figures (bench_prior.py)"
     )
@@ -282,6 +292,10 @@ def main(argv=None):
         help="host devices for the six outputs split over cores (default: one per core)",
     )
     a = ap.parse_args(argv)
+    global DTYPE
+    DTYPE = jnp.dtype(a.dtype).type
+    if a.default_sizes:
+        a.capacity = a.max_reg = a.active_size = None
     n_train = a.n_train or (10_000 if a.quick else 50_000)
     res = dict(
         machine=machine(),
