@@ -17,9 +17,10 @@ RFs per output, ``--no-search`` switches the search for the active set off,
 ``--compilation-cache`` keeps the compiled programs in JAX's persistent cache there (a second
 run reads them back: its first pass shows what is left of the compilation). It
 prints the wall time of the first pass from an empty model (compilations and growth included;
-the seconds spent compiling apart),
-the steady rate of a second pass over the same stream, the sizes the model ended with, its RFs,
-its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
+the seconds spent compiling apart, and the rate without them: one ``fit``
+over the stream, as the reference library is timed), its RFs, refusals and sizes, then the rate of a second pass over the same
+stream without compilation (a model that goes on creating RFs: its own RFs, refusals and sizes
+are printed too), its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
 time of one batched prediction of 10,000 queries (first call and again). The same script runs unchanged on
 code from before growing sizes (``PYTHONPATH=<old checkout>``), for the side-by-side figure.
 """
@@ -94,12 +95,17 @@ def main(argv=None) -> dict:
         first_pass_s=first,
         first_pass_compile_s=first_compile,
         first_pass_per_s=len(Xtr) / first,
+        first_pass_run_per_s=len(Xtr) / (first - first_compile),
         steady_per_s=len(Xtr) / steady,
         second_pass_compile_s=steady_compile,
+        first_pass_sizes=dict(capacity=state.config.capacity, max_reg=state.config.max_reg,
+                              active_size=state.config.top_k),
         sizes=dict(capacity=cfg.capacity, max_reg=cfg.max_reg, active_size=cfg.top_k),
         search=_search_info(state, again),
         n_rfs=np.asarray(jlwpr.num_rfs(state)).tolist(),
         n_refused=np.asarray(state.n_refused).tolist(),
+        second_pass_n_rfs=np.asarray(jlwpr.num_rfs(again)).tolist(),
+        second_pass_n_refused=np.asarray(again.n_refused).tolist(),
         n_saturated=np.asarray(state.n_saturated).tolist(),
         test_nmse=nmse.round(4).tolist(),
         nmse_in_sample=not args.hold_out,
@@ -109,8 +115,11 @@ def main(argv=None) -> dict:
         jax=jax.__version__,
     )
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
-          f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling), steady {out['steady_per_s']:.0f}"
-          f" samples/s; sizes {out['sizes']}; search {out['search']}; RFs {out['n_rfs']}; refused {out['n_refused']}; "
+          f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling; "
+          f"{out['first_pass_run_per_s']:.0f}/s without), RFs {out['n_rfs']}, refused {out['n_refused']}, "
+          f"sizes {out['first_pass_sizes']}; "
+          f"second pass {out['steady_per_s']:.0f} samples/s, RFs {out['second_pass_n_rfs']}, refused "
+          f"{out['second_pass_n_refused']}; sizes at its end {out['sizes']}; search {out['search']}; "
           f"saturated {out['n_saturated']}; {'in-sample' if not args.hold_out else 'test'} nMSE {out['test_nmse']}; "
           f"{out['bytes_per_slot']:.0f} bytes per slot; predict 10,000 queries: "
           f"{predict_first:.1f} s (with compilation), {predict_again:.1f} s again")

@@ -25,7 +25,10 @@ from .params import check_active_block
 from .state import LWPRState, empty_search
 from .store import fields, layout
 
-FILL = 0.75  #: before a chunk, grow the capacity of a store fuller than this.
+FILL = 0.75  #: a chunk rerun for room gets a capacity its RFs fill at most this much.
+#: after a chunk, the capacity grows where the next chunk, gaining MARGIN times as many
+#: RFs as this one, would not fit.
+MARGIN = 1
 DEFAULT_CHUNK = 1024  #: samples per compiled chunk of `fit`.
 #: the search's candidates double where more than 1/FULL_SHARE of a chunk's steps read all
 #: slots (such a step pays for the box test and the pass over all slots).
@@ -208,17 +211,15 @@ def run_growing(
     """``run(carry)`` (one compiled chunk) on a model that grows until the chunk fits.
 
     ``get``/``put`` read and replace the `LWPRState` inside ``carry`` (e.g. a closed loop's
-    state). Before the chunk the capacity doubles (within the limit) while any output is fuller
-    than `FILL`; if the chunk overflowed a size below its ceiling, the chunk is run again from
+    state). If the chunk overflowed a size below its ceiling, the chunk is run again from
     ``carry`` resized (`next_sizes`), so the result is that of a model at its ceilings. The
     capacity the rerun needs is the fullest output's live RFs after the chunk plus the creations
-    it refused (an estimate: a refused RF also changes what follows).
+    it refused (an estimate: a refused RF also changes what follows). After a chunk that fitted,
+    the capacity doubles (within the limit) where an output's live RFs plus `MARGIN` times the
+    net number it gained in the chunk would not fit (`projected_need`), so that a model that is
+    still creating RFs does not pay a rerun per chunk, and one that has stopped keeps its size.
     """
     before = gauges(get(carry))
-    cfg = get(carry).config
-    K = _room_for(cfg, int(before.live.max(initial=0)), cfg.capacity)
-    if K != cfg.capacity:
-        carry = put(carry, resize(get(carry), capacity=K))
     while True:
         out_carry, out = run(carry)
         after = gauges(get(out_carry))
@@ -226,8 +227,27 @@ def run_growing(
         sizes = next_sizes(get(carry).config, before.counters, after.counters, need)
         if not sizes:
             steps, full = after.steps - before.steps, after.full - before.full
-            return put(out_carry, tune_search(get(out_carry), steps, full)), out
+            state = tune_search(get(out_carry), steps, full)
+            K = _grown(state.config, projected_need(before.live, after.live), state.config.capacity)
+            if K != state.config.capacity:
+                state = resize(state, capacity=K)
+            return put(out_carry, state), out
         carry = put(carry, resize(get(carry), **sizes))
+
+
+def projected_need(before: np.ndarray, after: np.ndarray) -> int:
+    """The slots the next chunk may need: the largest of each output's live RFs ``after`` a
+    chunk plus `MARGIN` times what it gained in the chunk (``before``: its live RFs then)."""
+    gained = np.maximum(after - before, 0)
+    return int((after + MARGIN * gained).max(initial=0))
+
+
+def _grown(cfg, need: int, K: int) -> int:
+    """The capacity from ``K`` doubled (within the limit) until it holds ``need`` RFs."""
+    K_lim = _ceilings(cfg)[0]
+    while need > K and K < K_lim:
+        K = int(min(2 * K, K_lim))
+    return K
 
 
 def tune_search(after: LWPRState, steps: int, full: int) -> LWPRState:
