@@ -17,10 +17,11 @@ RFs per output, ``--no-search`` switches the search for the active set off,
 ``--compilation-cache`` keeps the compiled programs in JAX's persistent cache there (a second
 run reads them back: its first pass shows what is left of the compilation). It
 prints the wall time of the first pass from an empty model (compilations and growth included;
-the seconds spent compiling apart, and the rate without them: one ``fit``
-over the stream, as the reference library is timed), its RFs, refusals and sizes, then the rate of a second pass over the same
-stream without compilation (a model that goes on creating RFs: its own RFs, refusals and sizes
-are printed too), its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
+the seconds spent compiling apart), the rate of the same pass run again from the empty model
+with its programs compiled (one ``fit`` over the stream, as the reference library is timed),
+its RFs, refusals and sizes, then the rate of a second pass over the same
+stream (a model that goes on creating RFs, compiling the sizes it grows to: its own RFs,
+refusals and sizes are printed too), its counters, the nMSE of every 11th sample (held out), the store's bytes per slot and the
 time of one batched prediction of 10,000 queries (first call and again). The same script runs unchanged on
 code from before growing sizes (``PYTHONPATH=<old checkout>``), for the side-by-side figure.
 """
@@ -75,8 +76,10 @@ def main(argv=None) -> dict:
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     if args.no_search:
         state = jlwpr.resize(state, search_size=0)
-    run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # the first pass, from the empty model
+    # the first pass, from the empty model, twice: with its compilations, then compiled
+    run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=1)
     (state, _), first, first_compile = run.result, run.first_s, run.compile_s
+    first_again = run.steady_s
     run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=0)  # a second pass, from the trained model
     again, steady, steady_compile = run.result[0], run.first_s, run.compile_s
     pred = np.asarray(jlwpr.predict(state, X[test]).mean)
@@ -95,7 +98,8 @@ def main(argv=None) -> dict:
         first_pass_s=first,
         first_pass_compile_s=first_compile,
         first_pass_per_s=len(Xtr) / first,
-        first_pass_run_per_s=len(Xtr) / (first - first_compile),
+        first_pass_again_s=first_again,
+        first_pass_run_per_s=len(Xtr) / first_again,
         steady_per_s=len(Xtr) / steady,
         second_pass_compile_s=steady_compile,
         first_pass_sizes=dict(capacity=state.config.capacity, max_reg=state.config.max_reg,
@@ -116,7 +120,7 @@ def main(argv=None) -> dict:
     )
     print(f"{args.outputs} output(s), {len(Xtr)} samples: first pass {first:.1f} s "
           f"({out['first_pass_per_s']:.0f}/s incl. {first_compile:.1f} s compiling; "
-          f"{out['first_pass_run_per_s']:.0f}/s without), RFs {out['n_rfs']}, refused {out['n_refused']}, "
+          f"{out['first_pass_run_per_s']:.0f}/s run again, compiled), RFs {out['n_rfs']}, refused {out['n_refused']}, "
           f"sizes {out['first_pass_sizes']}; "
           f"second pass {out['steady_per_s']:.0f} samples/s, RFs {out['second_pass_n_rfs']}, refused "
           f"{out['second_pass_n_refused']}; sizes at its end {out['sizes']}; search {out['search']}; "
