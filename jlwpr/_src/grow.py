@@ -173,11 +173,11 @@ def gauges(state: LWPRState) -> Gauges:
                   full=int(a[:, 0, 5].sum()))
 
 
-def _room_for(cfg, need: int, K: int) -> int:
+def _room_for(cfg, need: int, K: int, fill: float = FILL) -> int:
     """The capacity from ``K`` doubled (within the limit) until ``need`` RFs fill at most
-    ``FILL`` of it."""
+    ``fill`` of it."""
     K_lim = _ceilings(cfg)[0]
-    while need > FILL * K and K < K_lim:
+    while need > fill * K and K < K_lim:
         K = int(min(2 * K, K_lim))
     return K
 
@@ -228,7 +228,8 @@ def run_growing(
         if not sizes:
             steps, full = after.steps - before.steps, after.full - before.full
             state = tune_search(get(out_carry), steps, full)
-            K = _grown(state.config, projected_need(before.live, after.live), state.config.capacity)
+            K = _room_for(state.config, projected_need(before.live, after.live),
+                          state.config.capacity, fill=1.0)
             if K != state.config.capacity:
                 state = resize(state, capacity=K)
             return put(out_carry, state), out
@@ -240,14 +241,6 @@ def projected_need(before: np.ndarray, after: np.ndarray) -> int:
     chunk plus `MARGIN` times what it gained in the chunk (``before``: its live RFs then)."""
     gained = np.maximum(after - before, 0)
     return int((after + MARGIN * gained).max(initial=0))
-
-
-def _grown(cfg, need: int, K: int) -> int:
-    """The capacity from ``K`` doubled (within the limit) until it holds ``need`` RFs."""
-    K_lim = _ceilings(cfg)[0]
-    while need > K and K < K_lim:
-        K = int(min(2 * K, K_lim))
-    return K
 
 
 def tune_search(after: LWPRState, steps: int, full: int) -> LWPRState:

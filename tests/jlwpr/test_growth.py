@@ -119,6 +119,36 @@ def test_a_burst_of_rfs_grows_in_one_rerun():
     _assert_states_equal(grown, big)
 
 
+def test_capacity_grows_after_a_chunk_for_the_next_one():
+    """After a chunk that fitted, the capacity doubles exactly while the live RFs plus the
+    chunk's gain would not fit: a model still creating RFs gets room before the next chunk
+    needs it, and one that has slowed down keeps its size, fuller than 3/4 included."""
+    from jlwpr._src.grow import run_growing
+
+    X, Y = cross_data("B", 1)
+    fit = jax.jit(jlwpr.fit)  # traced: runs at the capacity it is given
+    kept_full = grew = 0
+    for init_D, n in ((100.0, 250), (50.0, 100)):  # a burst that grows; a store that fills up
+        s = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": init_D})
+        for k in range(0, 3000, n):
+            before = int(jlwpr.num_rfs(s)[0])
+            tried = []
+
+            def chunk(st, k=k, n=n, tried=tried):
+                tried.append(st.config.capacity)
+                return fit(st, X[k : k + n], Y[k : k + n])
+
+            s, _ = run_growing(chunk, s)
+            after, K = int(jlwpr.num_rfs(s)[0]), s.config.capacity
+            need, expected = after + max(after - before, 0), tried[-1]
+            while need > expected:
+                expected *= 2
+            assert K == expected and int(s.n_refused[0]) == 0
+            grew += K > tried[-1]
+            kept_full += K == tried[-1] and after > 0.75 * K
+    assert grew >= 1 and kept_full >= 1
+
+
 def test_resize_keeps_predictions_and_refuses_shrinking():
     X, Y = cross_data("B", 2)
     X, Y = X[:2000], Y[:2000]
