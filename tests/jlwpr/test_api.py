@@ -114,13 +114,14 @@ def test_update_equals_fit(stream):
 def test_padded_chunk_rows_change_nothing(stream):
     """The last chunk's padding rows are skipped by a branch (`update.scan_valid`): a stream
     cut into padded chunks gives the state and predictions of one unpadded chunk, bit for bit
-    (the oracle: the same stream with no padding)."""
+    (the oracle: the same stream with no padding; the two runs grow after different chunks, so
+    they are compared at the same sizes)."""
     X, Y = stream
     s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
     a, ya = jlwpr.fit(s, X[:300], Y[:300], chunk=128)  # 300 = 128 + 128 + 44 and 84 padding
     b, yb = jlwpr.fit(s, X[:300], Y[:300], chunk=300)
     assert ya.shape == (300, 1) and int(a.n_data) == 300 and int(a.n_skipped) == 0
-    assert _leaves_equal(a, b) and np.array_equal(ya, yb)
+    assert _leaves_equal(*_same_sizes(a, b)) and np.array_equal(ya, yb)
 
 
 def test_save_load_bit_identical_and_continues(tmp_path, stream):
