@@ -5,7 +5,8 @@
 - ``--controllers full,gravity-residual``: LWPR controllers, each a prior kind of
   `dynamics.make_prior` with the suffix ``-residual`` for the residual mode (the paper's mode,
   eq. 8's Taylor RFs, is the default);
-- ``--plant``, ``--friction`` (eq. 9's reading, `sweeps.settings`), ``--config``, ``--out``.
+- ``--plant``, ``--friction`` (eq. 9's reading, `sweeps.settings`), ``--config``, ``--out``
+  (`check_out`).
 
 Nothing here imports JAX at module level: the commands configure it before it starts.
 """
@@ -55,22 +56,47 @@ CONTROLLERS_EXPECTED = ("expected comma-separated prior kinds of {kinds}, each o
 
 
 def controller_names(text: str) -> list[str]:
-    """The controllers of ``--controllers`` (``prior`` or ``prior-residual``), validated; an
-    empty text gives none.
+    """The controllers of ``--controllers`` (``prior`` or ``prior-residual``), validated, at
+    least one.
 
     Raises:
-      InputError: on an unknown prior kind or mode.
+      InputError: on an empty list (``,``), an unknown prior kind or mode.
     """
     from dynamics.priors import PRIOR_KINDS
     from sweeps.settings import InputError
 
     names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise InputError("no controller in --controllers: "
+                         + CONTROLLERS_EXPECTED.format(kinds=PRIOR_KINDS) + f", got {text!r}")
     for n in names:
         prior, mode = split_controller(n)
         if prior not in PRIOR_KINDS or mode not in MODES:
             raise InputError(f"unknown controller {n!r} in --controllers: "
                              + CONTROLLERS_EXPECTED.format(kinds=PRIOR_KINDS))
     return names
+
+
+def check_out(path: str) -> None:
+    """``--out``: create the results folder and check that files can be written there, before
+    any work.
+
+    Raises:
+      InputError: naming the folder, if it cannot be created or written (a file, a folder
+        under a file, a read-only folder).
+    """
+    import os
+    import tempfile
+
+    from sweeps.settings import InputError
+
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write_check_"):
+            pass
+    except OSError as err:
+        raise InputError(f"cannot write the results folder {path}: "
+                         f"{err.strerror or err}") from None
 
 
 def settings(args):

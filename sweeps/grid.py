@@ -56,16 +56,12 @@ def _positive_float(text: str) -> float:
 
 def _controllers(text: str) -> list[tuple[str, str]]:
     """``--controllers``: at least one, as (prior, mode) pairs (`sweeps.cli.controller_names`)."""
-    from dynamics.priors import PRIOR_KINDS
     from sweeps.settings import InputError
 
     try:
         names = cli.controller_names(text)
     except InputError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
-    if not names:
-        raise argparse.ArgumentTypeError(
-            cli.CONTROLLERS_EXPECTED.format(kinds=PRIOR_KINDS) + f", got {text!r}")
     return [cli.split_controller(n) for n in names]
 
 
@@ -169,12 +165,34 @@ def configurations(args) -> list[dict]:
             for c in grid(**axes, prior=[prior], mode=[mode])]
 
 
+def check_values(args, settings) -> None:
+    """Each value of the axes given on the command line (``--w-gen``, ``--init-D``,
+    ``--init-alpha``, ``--penalty``, ``--kappa``) with the base ``settings``, by the validators
+    of one configuration's settings (`sweeps.sweep.space.settings_for`, `Settings.check`: the
+    ranges of `jlwpr.make_params`), before anything compiles.
+
+    Raises:
+      InputError: naming the option and the value, on one out of range (``--w-gen 1.5``).
+    """
+    from sweeps.settings import InputError, init_D_label
+    from sweeps.sweep.space import TRACED, settings_for
+
+    for axis in TRACED:
+        for v in getattr(args, axis) or ():
+            try:
+                settings_for(settings, {axis: v}).check()
+            except InputError as err:
+                label = init_D_label(v) if axis == "init_D" else f"{v:g}"
+                raise InputError(f"--{axis.replace('_', '-')} {label}: {err}") from None
+
+
 def run(args) -> dict | None:
     """Run the sweep of ``args``; returns the JSON summary (``sweep.json``), or None in a
     process other than process 0 (which alone writes and summarises).
 
     Raises:
-      InputError: on bad settings, configurations or results folder, before anything compiles.
+      InputError: on bad settings, configurations, axis values (`check_values`) or results
+        folder (`sweeps.cli.check_out`), before anything compiles.
     """
     import contextlib
 
@@ -203,7 +221,10 @@ def run(args) -> dict | None:
         cfgs = configurations(args)
     except ValueError as err:
         raise InputError(str(err)) from None
+    check_values(args, settings)
     writer = jax.process_index() == 0
+    if writer:
+        cli.check_out(args.out)
     exp = experiment(settings)
     chunk = args.chunk or (1 if jax.default_backend() == "cpu" else 8) * jax.device_count()
     with sweep_lock(args.out) if writer else contextlib.nullcontext():

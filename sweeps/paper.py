@@ -57,25 +57,6 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def check_out(path: str) -> None:
-    """Create the results folder and check that files can be written there.
-
-    Raises:
-      InputError: if it cannot be created or written.
-    """
-    import tempfile
-
-    from sweeps.settings import InputError
-
-    try:
-        os.makedirs(path, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".write_check_"):
-            pass
-    except OSError as err:
-        raise InputError(f"cannot write the results folder {path}: "
-                         f"{err.strerror or err}") from None
-
-
 def prepare(args):
     """Validate every input and create ``--out``, before any work; returns the `Settings`.
 
@@ -88,7 +69,7 @@ def prepare(args):
     cli.controller_names(args.controllers)
     if args.jobs is not None and args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
-    check_out(args.out)
+    cli.check_out(args.out)
     return settings
 
 

@@ -183,16 +183,20 @@ class Settings:
         on them (omega) are resolved.
 
         Raises:
-          InputError: naming the file, if it cannot be read or parsed or holds a bad setting.
+          InputError: naming the file, if it cannot be read, is not UTF-8 text or not JSON, or
+            holds a bad setting.
         """
         d = {}
         if path is not None:
             try:
-                with open(path) as f:
+                with open(path, encoding="utf-8") as f:
                     d = json.load(f)
             except OSError as err:
                 raise InputError(f"cannot read the settings file {path}: {err.strerror}"
                                  ) from None
+            except UnicodeDecodeError as err:
+                raise InputError(f"{path} is not UTF-8 text (JSON must be): byte "
+                                 f"{err.object[err.start]:#04x} at offset {err.start}") from None
             except json.JSONDecodeError as err:
                 raise InputError(f"{path} is not valid JSON: {err}") from None
         if overrides and isinstance(d, dict):

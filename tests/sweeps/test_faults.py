@@ -109,20 +109,24 @@ def test_commands_refuse_bad_settings_before_any_work(tmp_path, capsys, no_work,
 # ----------------------------------------------------------------------------- paper: folder
 
 
-@pytest.mark.parametrize("case", ["under a file", "controller", "jobs"])
+#: case: (--controllers, --jobs, words of the error); "under a file": --out under a file
+PAPER_ARGS = {
+    "under a file": ("full", "1", "cannot write the results folder {out}"),
+    "controller": ("full,ful-residual", "1", "unknown controller 'ful-residual'"),
+    "no controller": (",", "1", "no controller in --controllers: expected comma-separated"),
+    "jobs": ("full", "0", "--jobs must be >= 1, got 0"),
+}
+
+
+@pytest.mark.parametrize("case", list(PAPER_ARGS))
 def test_paper_refuses_bad_output_or_controller_before_any_work(tmp_path, capsys, no_work, case):
     (tmp_path / "file").write_text("x")
-    out, ctrl, jobs = str(tmp_path / "file" / "res"), "full", "1"
-    if case != "under a file":
-        out = str(tmp_path / "res")
-        ctrl, jobs = ("full,ful-residual", "1") if case == "controller" else ("full", "0")
+    out = str(tmp_path / ("file" if case == "under a file" else "") / "res")
+    ctrl, jobs, words = PAPER_ARGS[case]
     rc = paper.main(["--protocol", "smoke", "--out", out, "--controllers", ctrl, "--jobs", jobs,
                      "--no-progress"])
     err = capsys.readouterr().err
-    words = {"under a file": f"cannot write the results folder {out}",
-             "controller": "unknown controller 'ful-residual'",
-             "jobs": "--jobs must be >= 1, got 0"}[case]
-    assert rc == 2 and words in err
+    assert rc == 2 and words.format(out=out) in err, err
     assert (tmp_path / "file").read_text() == "x" and not (tmp_path / "res").exists()
 
 
@@ -214,7 +218,9 @@ def test_paper_run_flags_divergence_and_keeps_finished_controllers(tmp_path, mon
     assert s["complete"] is False and s["done"] == ["ct"] and "ct" in s["diverged"]
     assert "CT **DIVERGED**" in (out / "table1.md").read_text()
     monkeypatch.setattr(proto, "run_stage", run_stage)
-    assert paper.main(argv[:5] + ["", *argv[6:]]) == 1  # CT alone, to the end
+    loop_configs = paper.loop_configs  # CT alone (an empty --controllers is refused), to the end
+    monkeypatch.setattr(paper, "loop_configs", lambda *a: loop_configs(*a)[:1])
+    assert paper.main(argv) == 1
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is True and s["diverged"] == {"ct": s["diverged"]["ct"]}
 
@@ -350,6 +356,77 @@ def test_grid_distributed_arguments_fall_back_to_the_environment(monkeypatch):
     a = grid.parse_args(["--distributed"])
     assert (a.coordinator, a.num_processes, a.process_id) == ("10.0.0.1:1234", 4, 3)
     assert grid.parse_args(["--distributed", "--process-id", "1"]).process_id == 1
+
+
+# ----------------------------------------------------------------------------- both command lines
+
+
+def _main(command, *argv):
+    """``sweeps.paper`` or ``sweeps.grid``'s `main` on the smoke protocol, quietly."""
+    if command == "paper":
+        return paper.main(["--protocol", "smoke", "--no-progress", *argv])
+    return grid.main(["--task", "stream", "--protocol", "smoke", "--cpu-devices", "1",
+                      "--no-progress", *argv])
+
+
+#: ways ``--out`` cannot be written: a path that is a file, a folder under a file, a read-only
+#: folder (root writes there anyway: skipped)
+BAD_OUT = ["a file", "under a file", "read-only"]
+
+
+@pytest.mark.parametrize("case", BAD_OUT)
+@pytest.mark.parametrize("command", ["paper", "grid"])
+def test_commands_refuse_an_output_folder_they_cannot_write(tmp_path, capsys, no_work, command,
+                                                            case):
+    (tmp_path / "file").write_text("x")
+    out = {"a file": tmp_path / "file", "under a file": tmp_path / "file" / "res",
+           "read-only": tmp_path / "ro"}[case]
+    if case == "read-only":
+        out.mkdir()
+        out.chmod(0o555)
+        if os.access(out, os.W_OK):
+            pytest.skip("this user writes into read-only folders (root)")
+    rc = _main(command, "--out", str(out))
+    err = capsys.readouterr().err
+    assert rc == 2 and f"python -m sweeps.{command}: error: cannot write the results folder " \
+                       f"{out}" in err, err
+    assert (tmp_path / "file").read_text() == "x"
+    assert case != "read-only" or list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["paper", "grid"])
+def test_commands_refuse_a_settings_file_that_is_not_utf8(tmp_path, capsys, no_work, command):
+    path = tmp_path / "settings.json"
+    path.write_bytes(b"\xff\xfe{")
+    rc = _main(command, "--config", str(path), "--out", str(tmp_path / "out"))
+    err = capsys.readouterr().err
+    assert rc == 2 and f"python -m sweeps.{command}: error: {path} is not UTF-8 text" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+#: (grid arguments, words of the error: the option, its value and the range's validator's)
+GRID_RANGES = [
+    (["--w-gen", "1.5"], "--w-gen 1.5: lwpr: w_gen must lie in (0.0, 1.0), got 1.5"),
+    (["--w-gen", "0.1,nan"], "--w-gen nan: lwpr: w_gen must be finite, got nan"),
+    (["--init-D", "0"], "--init-D 0: lwpr: init_D must be finite and > 0"),
+    (["--init-D", "2:0:1"], "--init-D 2:0:1: lwpr: init_D must be finite and > 0"),
+    (["--init-alpha", "0"], "--init-alpha 0: lwpr: init_alpha must be finite and > 0, got 0.0"),
+    (["--penalty", "-1"], "--penalty -1: lwpr: penalty must lie in [0.0, inf), got -1.0"),
+    (["--kappa", "-1"], "--kappa -1: kappa must be finite and > 0, got -1.0"),
+]
+
+
+@pytest.mark.parametrize("argv, words", GRID_RANGES, ids=[" ".join(a) for a, _ in GRID_RANGES])
+def test_grid_refuses_values_out_of_range_naming_the_option(tmp_path, capsys, no_work, argv,
+                                                            words):
+    out = tmp_path / "out"
+    rc = _main("grid", *argv, "--out", str(out))
+    err = capsys.readouterr().err
+    assert rc == 2 and f"python -m sweeps.grid: error: {words}" in err, err
+    assert not out.exists()  # refused before the folder is touched
+    with pytest.raises(AssertionError, match="work started"):  # values in range: accepted
+        _main("grid", "--w-gen", "0.5", "--init-D", "2:50:0.5", "--penalty", "0",
+              "--kappa", "2", "--out", str(out))
 
 
 # ----------------------------------------------------------------------------- two processes
