@@ -16,20 +16,25 @@ The controllers run side by side, one per thread and host device (``--jobs``, de
 count; `jobs`): each closed loop is a jitted computation on one XLA thread, so on C cores C of
 them run at once.
 
-Every input is validated and ``--out`` created before any work (bad input: exit status 2); the
+Every input is validated and ``--out`` created before any work (bad input: exit status 2).
+The folder then describes the run in progress: the files an earlier run wrote there are removed
+(`output_names`; no other file) and ``summary.json`` says ``complete: false`` for this run; the
 tables and ``summary.json`` are rewritten after every controller; a controller whose RMS error
 is non-finite or above `sweeps.protocol.DIVERGE_DEG` (30 deg) is flagged there and the exit
-status is 1.
+status is 1. Ctrl-C cancels the queued controllers and ends the process at once with status 130,
+the finished controllers kept (`run`, `main`); a second Ctrl-C ends it at once too.
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import dataclasses
 import os
 import platform
 import queue
+import signal
 import sys
 import threading
 import time
@@ -71,6 +76,43 @@ def prepare(args):
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
     cli.check_out(args.out)
     return settings
+
+
+def figure_names(protocols) -> list[str]:
+    """The figures of `write_figures`: Fig. 2, the learning curves per table, the RFs."""
+    return ["fig2_asterisk.png", *(f"learning_curves_{p.name}.png" for p in protocols),
+            "rfs.png"]
+
+
+def output_names(protocols) -> list[str]:
+    """Every file `run` writes in ``--out``: the tables, the figures and ``summary.json``."""
+    from sweeps.report import TABLE_FORMATS
+
+    return [*(f"{p.name}.{ext}" for p in protocols for ext in TABLE_FORMATS),
+            *figure_names(protocols), "summary.json"]
+
+
+def start_outputs(out: str, protocols, summary: dict) -> None:
+    """Make ``out`` describe the run that starts: remove the files an earlier run wrote there
+    (`output_names`; no other file), then write this run's ``summary`` (``complete`` false,
+    nothing done) as ``summary.json``.
+
+    Raises:
+      InputError: if one of them cannot be removed (e.g. a folder of that name).
+    """
+    from sweeps import report
+    from sweeps.settings import InputError
+
+    for name in output_names(protocols):
+        path = os.path.join(out, name)
+        try:
+            os.remove(path)
+        except FileNotFoundError:
+            pass
+        except OSError as err:
+            raise InputError(f"cannot remove {path}, an earlier run's: "
+                             f"{err.strerror or err}") from None
+    report.write_json(os.path.join(out, "summary.json"), dict(summary, tables={}, diverged={}))
 
 
 def loop_configs(names, plant: str) -> list:
@@ -145,15 +187,70 @@ class Stages(NamedTuple):
                                progress=self.bar, label=self.name, stop=self.stop, **kw)
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (or a `KeyboardInterrupt` of a controller) while `run` ran the controllers: the
+    queued ones were cancelled, the running ones stop before their next chunk."""
+
+    def __init__(self, running: int):
+        super().__init__(f"{running} controller(s) still running")
+        self.running = running  #: controllers still compiling or in a chunk, not cancellable.
+
+
+def end_process(status: int) -> None:
+    """End the process at once with exit ``status``, without waiting for the controllers still
+    running: XLA cannot cancel a compilation or a chunk, so Python would wait for them at exit
+    (over a minute), and a Ctrl-C during that wait aborted the process in XLA's threads.
+    Standard output and error are flushed first; no file of ``--out`` is being written (`run`).
+    """
+    for f in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            f.flush()
+    os._exit(status)
+
+
+@contextlib.contextmanager
+def ctrl_c(stop: threading.Event, lock):
+    """While `run` runs in the main thread, with Python's own SIGINT handler in place: the
+    first Ctrl-C sets ``stop`` (the controllers stop before their next chunk) and raises
+    `KeyboardInterrupt` as Python's handler would; a second one ends the process at once with
+    status 130 (`end_process`), after the write in flight if any (``lock``, at most 5 s)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield  # another thread, or SIGINT ignored or handled by the caller: leave it
+        return
+
+    def handler(signum, frame):
+        if stop.is_set():
+            lock.acquire(timeout=5)
+            print("python -m sweeps.paper: interrupted again, exiting", file=sys.stderr)
+            end_process(130)
+        stop.set()
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run(args) -> dict:
     """Run the experiment of ``args`` (see `parse_args`); returns the summary dict.
 
-    Every input is validated and ``--out`` created first (`prepare`); the tables and
-    ``summary.json`` are rewritten after every controller (``complete`` false until the end),
-    so an interrupted run keeps the controllers it finished.
+    Every input is validated and ``--out`` created first (`prepare`); then the folder describes
+    this run (`start_outputs`: ``summary.json`` with ``complete`` false, the earlier run's
+    tables and figures removed); the tables and ``summary.json`` are rewritten after every
+    controller, so an interrupted run keeps the controllers it finished.
+
+    The controllers run on ``--jobs`` threads (`jobs`). On Ctrl-C (`ctrl_c`) or an error in a
+    controller, the queued controllers are cancelled (never compiled), the running ones stop
+    before their next chunk and write nothing more, and the files on disk are whole when it
+    raises: `Interrupted` says how many are still running (compiling, or in a chunk), which
+    the caller may leave behind (`main` ends the process, `end_process`).
 
     Raises:
       InputError: on bad input, before any work.
+      Interrupted: on Ctrl-C while the controllers run; KeyboardInterrupt before.
     """
     from dynamics import runtime
 
@@ -163,20 +260,42 @@ def run(args) -> dict:
     runtime.configure(threads=1, compilation_cache=runtime.compilation_cache_dir())
     t_start = time.time()
     settings = prepare(args)
+    from sweeps.protocol import PROTOCOLS
+
+    protocols = PROTOCOLS[args.protocol]
+    cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
+    got = Collected(results={p.name: {} for p in protocols})
+    start_outputs(args.out, protocols,
+                  summary_of(args, settings, cfgs, protocols, got, t_start, complete=False))
+    # lock: the controllers' writes; re-entrant, since a second Ctrl-C's handler takes it in the
+    # main thread, which may hold it already
+    lock, stop = threading.RLock(), threading.Event()
+    with ctrl_c(stop, lock):
+        exp = run_controllers(args, settings, protocols, cfgs, got, n_jobs, t_start, lock, stop)
+        if not args.no_figures:
+            write_figures(args.out, exp, protocols, got)
+        final = summary_of(args, settings, cfgs, protocols, got, t_start, complete=True, exp=exp)
+        return dict(final, markdown=write_outputs(args.out, protocols, got.results, final))
+
+
+def run_controllers(args, settings, protocols, cfgs, got: Collected, n_jobs: int,
+                    t_start: float, lock, stop: threading.Event):
+    """Build the experiment and run the controllers ``cfgs``, ``n_jobs`` at a time, each on
+    its own thread and device, into ``got``, writing the tables and ``summary.json`` after
+    each (under ``lock``, unless ``stop`` is set); returns the experiment.
+
+    Raises:
+      Interrupted: on a `KeyboardInterrupt` once the controllers run (`run`).
+    """
     import jax
     from tqdm.auto import tqdm
 
     from sweeps.experiment import experiment
-    from sweeps.protocol import PROTOCOLS
 
     exp = experiment(settings)
-    protocols = PROTOCOLS[args.protocol]
-    cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
-    got = Collected(results={p.name: {} for p in protocols})
+    order = [c.name for c in cfgs]
     bar = tqdm(total=total_cycles(cfgs, protocols), unit="cycle", disable=args.no_progress,
                file=sys.stdout, desc=f"{len(cfgs)} controllers, {n_jobs} at a time")
-    order = [c.name for c in cfgs]
-    lock, stop = threading.Lock(), threading.Event()
     free = queue.SimpleQueue()  # a controller runs on a device no other running one holds
     devices = jax.devices()
     for i in range(n_jobs):
@@ -185,27 +304,38 @@ def run(args) -> dict:
     def one(cfg) -> None:
         device = free.get()
         try:
+            if stop.is_set():  # started as the others were cancelled
+                return
             with jax.default_device(device):
                 done = run_controller(exp, cfg, protocols, bar, stop)
         finally:
             free.put(device)
         with lock:
+            if stop.is_set():  # interrupted: the files stay as they are
+                return
             got.merge(done, order)
-            write_outputs(args.out, protocols, got.results,
-                          summary_of(args, exp, cfgs, protocols, got, t_start, complete=False))
+            write_outputs(args.out, protocols, got.results, summary_of(
+                args, settings, cfgs, protocols, got, t_start, complete=False, exp=exp))
 
-    with concurrent.futures.ThreadPoolExecutor(n_jobs) as pool:
-        try:
-            for f in [pool.submit(one, c) for c in cfgs]:
-                f.result()
-        except BaseException:
-            stop.set()  # the other controllers stop at their next chunk
-            raise
-    bar.close()
-    if not args.no_figures:
-        write_figures(args.out, exp, protocols, got)
-    final = summary_of(args, exp, cfgs, protocols, got, t_start, complete=True)
-    return dict(final, markdown=write_outputs(args.out, protocols, got.results, final))
+    pool = concurrent.futures.ThreadPoolExecutor(n_jobs, thread_name_prefix="sweeps.paper")
+    futures = []
+    try:
+        for c in cfgs:
+            futures.append(pool.submit(one, c))
+        for f in futures:
+            f.result()
+    except BaseException as err:
+        stop.set()  # the running controllers stop before their next chunk, and write nothing
+        with lock:  # ... once the write in flight, if any, is done
+            pass
+        pool.shutdown(wait=False, cancel_futures=True)  # the queued ones never start
+        if isinstance(err, KeyboardInterrupt):
+            raise Interrupted(sum(not f.done() for f in futures)) from None
+        raise
+    finally:
+        bar.close()
+    pool.shutdown()
+    return exp
 
 
 def jobs(requested: int | None, n_controllers: int) -> int:
@@ -298,21 +428,23 @@ def run_learner(stages: Stages, state0, name: str, protocols, got: Collected) ->
     return max(s1, s2) * exp.t_cycle["slow"] + (f1 + f2) * exp.t_cycle["fast"]
 
 
-def summary_of(args, exp, cfgs, protocols, got: Collected, t_start: float,
-               complete: bool) -> dict:
-    """``summary.json`` of the controllers run so far (`write_outputs` adds the tables)."""
+def summary_of(args, settings, cfgs, protocols, got: Collected, t_start: float,
+               complete: bool, exp=None) -> dict:
+    """``summary.json`` of the controllers run so far (`write_outputs` adds the tables); the
+    gains and normalisation once the experiment ``exp`` is built."""
     import jax
     import numpy as np
 
-    settings, gains = exp.settings, exp.gains
+    built = {} if exp is None else dict(
+        gains=dict(kp=np.asarray(exp.gains.kp).tolist(), kd=np.asarray(exp.gains.kd).tolist()),
+        norm_in=np.asarray(exp.norm_in).tolist(), norm_out=np.asarray(exp.norm_out).tolist())
     return dict(
         protocol=args.protocol, plant=args.plant, friction=settings.friction,
         settings=settings.to_dict(), complete=complete,
         controllers=[c.name for c in cfgs], done=list(got.timing),
         protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
                                 eval_cycles=p.eval_cycles()) for p in protocols},
-        gains=dict(kp=np.asarray(gains.kp).tolist(), kd=np.asarray(gains.kd).tolist()),
-        norm_in=exp.norm_in.tolist(), norm_out=exp.norm_out.tolist(),
+        **built,
         timing=got.timing, total_wall_s=time.time() - t_start,
         rms={p.name: {k: {t: np.asarray(v).tolist() for t, v in r.items()}
                       for k, r in got.results[p.name].items()} for p in protocols},
@@ -336,22 +468,22 @@ def write_figures(out: str, exp, protocols, got: Collected) -> None:
     def tool(label):
         return np.asarray(tool_position(exp.robot, got.qlogs[label]))
 
+    asterisk, *learning_curves, rfs = (os.path.join(out, n) for n in figure_names(protocols))
     curves, main = {}, "lwpr-full"
     if "ct" in got.qlogs:
         curves["CT"] = tool("ct")
     if main + ":initial" in got.qlogs:
         curves["LWPR full prior, initial"] = tool(main + ":initial")
         curves[f"LWPR full prior, {protocols[0].slow_train_s:g} s"] = tool(main + ":trained")
-    report.fig_asterisk(os.path.join(out, "fig2_asterisk.png"), exp.paths["slow"].p, curves,
+    report.fig_asterisk(asterisk, exp.paths["slow"].p, curves,
                         "Fig. 2: slow asterisk, task space")
-    for p in protocols:
+    for p, path in zip(protocols, learning_curves, strict=True):
         lw_curves = {k: v for k, v in got.results[p.name].items() if k != "ct"}
-        report.fig_learning_curves(os.path.join(out, f"learning_curves_{p.name}.png"),
-                                   lw_curves, exp.t_cycle, got.results[p.name].get("ct"),
+        report.fig_learning_curves(path, lw_curves, exp.t_cycle, got.results[p.name].get("ct"),
                                    f"Learning curves ({p.name} protocol)")
     if got.rfs:
-        report.fig_rfs(os.path.join(out, "rfs.png"), got.rfs, RF_EVERY * DT_CONTROL,
-                       got.t_switch, "RFs over time (slow, then fast at the dotted line)")
+        report.fig_rfs(rfs, got.rfs, RF_EVERY * DT_CONTROL, got.t_switch,
+                       "RFs over time (slow, then fast at the dotted line)")
 
 
 def print_summary(summary: dict) -> None:
@@ -389,7 +521,11 @@ def print_summary(summary: dict) -> None:
 
 def main(argv=None) -> int:
     """Console entry point (``jlwpr-paper``): 0 on success, 1 if a controller diverged, 2 on
-    bad input (before any work), 130 if interrupted (the finished controllers are kept)."""
+    bad input (before any work), 130 if interrupted (the finished controllers are kept).
+
+    Interrupted while controllers are still compiling or in a chunk (`Interrupted`), it ends
+    the process at once with 130 (`end_process`) rather than return and wait for them at exit.
+    """
     from sweeps.settings import InputError
 
     args = parse_args(argv)
@@ -398,9 +534,11 @@ def main(argv=None) -> int:
     except InputError as err:
         print(f"python -m sweeps.paper: error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print(f"interrupted; the controllers finished so far are in {os.path.abspath(args.out)}/ "
               "(summary.json: complete false)", file=sys.stderr)
+        if getattr(err, "running", 0):
+            end_process(130)
         return 130
     print_summary(summary)
     print(f"results in {os.path.abspath(args.out)}/")

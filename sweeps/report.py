@@ -144,12 +144,17 @@ def write_json(path: str, obj) -> None:
     write_text(path, json.dumps(_finite(obj), indent=1, allow_nan=False))
 
 
+TABLE_FORMATS = ("md", "csv", "json")
+"""The files of one table, ``table.md``, ``table.csv`` and ``table.json`` (`write_table`)."""
+
+
 def write_table(out_dir: str, table: str, rows: list[dict], title: str) -> str:
     """Write ``table.md``, ``table.csv`` and ``table.json``; return the Markdown."""
     os.makedirs(out_dir, exist_ok=True)
+    path = {ext: os.path.join(out_dir, f"{table}.{ext}") for ext in TABLE_FORMATS}
     md = markdown(table, rows, title)
-    write_text(os.path.join(out_dir, f"{table}.md"), md)
-    write_json(os.path.join(out_dir, f"{table}.json"), rows)
+    write_text(path["md"], md)
+    write_json(path["json"], rows)
     n = len(rows[0]["rms"]) if rows else 6
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -159,7 +164,7 @@ def write_table(out_dir: str, table: str, rows: list[dict], title: str) -> str:
         p = r["paper"] if r["paper"] is not None else [""] * (n + 1)
         w.writerow([r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
                     f"{r['avg']:.4f}", *p, r.get("status", "ok").upper(), r.get("reason", "")])
-    write_text(os.path.join(out_dir, f"{table}.csv"), buf.getvalue())
+    write_text(path["csv"], buf.getvalue())
     return md
 
 

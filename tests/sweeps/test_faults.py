@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -135,7 +136,155 @@ def test_paper_creates_the_output_folder_before_any_work(tmp_path, no_work):
     args = paper.parse_args(["--protocol", "smoke", "--out", str(out), "--no-progress"])
     with pytest.raises(AssertionError, match="work started"):
         paper.run(args)
-    assert out.is_dir() and list(out.iterdir()) == []  # created, the write check left nothing
+    assert out.is_dir() and os.listdir(out) == ["summary.json"]  # the write check left nothing
+    assert json.loads((out / "summary.json").read_text())["complete"] is False
+
+
+# ----------------------------------------------------------------------------- paper: interrupts
+
+#: the files of an earlier run of ``sweeps.paper`` in its folder, besides ``summary.json``
+EARLIER_RUN = [f"table{i}.{ext}" for i in (1, 2) for ext in ("md", "csv", "json")] + [
+    "fig2_asterisk.png", "learning_curves_table1.png", "learning_curves_table2.png", "rfs.png"]
+PAPER_ARGV = ["--protocol", "smoke", "--plant", "native", "--jobs", "1", "--no-figures"]
+
+
+def _earlier_run(out):
+    """A folder holding a complete earlier run, and a file of the user's."""
+    out.mkdir()
+    for name in EARLIER_RUN:
+        (out / name).write_text("earlier run")
+    (out / "summary.json").write_text(json.dumps(
+        {"complete": True, "protocol": "quick", "controllers": ["ct", "lwpr-full"]}))
+    (out / "notes.txt").write_text("the user's")
+
+
+def _this_run(out, controllers, protocol="smoke"):
+    """``summary.json`` describes the run in progress; the earlier run's files are gone."""
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False and s["protocol"] == protocol and s["done"] == []
+    assert s["controllers"] == controllers and s["settings"]["friction"] == "rtb"
+    assert sorted(os.listdir(out)) == ["notes.txt", "summary.json"]
+    assert (out / "notes.txt").read_text() == "the user's"
+
+
+def test_paper_folder_describes_the_run_in_progress_from_its_start(tmp_path, capsys, no_work,
+                                                                  monkeypatch):
+    """Interrupted before its first controller (while the experiment is built), a run in the
+    folder of a complete earlier run leaves its own summary (complete: false), not the earlier
+    one's, and none of the earlier run's tables and figures; the user's files stay."""
+    import sweeps.experiment
+
+    def interrupted(settings):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweeps.experiment, "experiment", interrupted)
+    out = tmp_path / "res"
+    _earlier_run(out)
+    rc = paper.main([*PAPER_ARGV, "--controllers", "none", "--out", str(out), "--no-progress"])
+    assert rc == 130 and "(summary.json: complete false)" in capsys.readouterr().err
+    _this_run(out, ["ct", "lwpr-none"])
+
+
+def _fake_experiment(settings):
+    """What `sweeps.paper.run` reads of an experiment besides the controllers' runs."""
+    import types
+
+    return types.SimpleNamespace(settings=settings, norm_in=np.ones(18), norm_out=np.ones(6),
+                                 gains=types.SimpleNamespace(kp=np.ones(6), kd=np.ones(6)))
+
+
+def test_paper_ctrl_c_cancels_the_queued_controllers(tmp_path, capsys, no_work, monkeypatch):
+    """Ctrl-C (SIGINT) while the first of four controllers compiles (``--jobs 1``): the three
+    queued ones never start, `main` returns 130 at once and, since the compilation cannot be
+    cancelled, ends the process without waiting for it (`sweeps.paper.end_process`)."""
+    import sweeps.experiment
+
+    started, compiled, ended = [], threading.Event(), []
+
+    def compile_and_run(exp, cfg, protocols, bar, stop=None):
+        started.append(cfg.name)
+        if len(started) == 1:
+            time.sleep(0.5)  # the others are queued
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C: to the main thread
+            compiled.wait(10)  # a compilation XLA cannot cancel
+        raise KeyboardInterrupt  # the first chunk sees the stop
+
+    monkeypatch.setattr(sweeps.experiment, "experiment", _fake_experiment)
+    monkeypatch.setattr(paper, "run_controller", compile_and_run)
+    monkeypatch.setattr(paper, "end_process", ended.append, raising=False)
+    out = tmp_path / "res"
+    _earlier_run(out)
+    before, t0 = set(threading.enumerate()), time.monotonic()
+    try:
+        rc = paper.main([*PAPER_ARGV, "--controllers", "full,gravity,none", "--out", str(out),
+                         "--no-progress"])
+        took = time.monotonic() - t0
+    finally:
+        compiled.set()
+    assert rc == 130 and ended == [130] and took < 5, (ended, took)
+    for t in set(threading.enumerate()) - before:  # what the process would wait for at exit
+        if not t.daemon:
+            t.join(10)
+    assert started == ["ct"]
+    assert "(summary.json: complete false)" in capsys.readouterr().err
+    _this_run(out, ["ct", "lwpr-full", "lwpr-gravity", "lwpr-none"])
+
+
+def test_paper_second_ctrl_c_ends_the_process_at_once(monkeypatch):
+    """While the controllers run (`sweeps.paper.ctrl_c`), the first SIGINT stops them and
+    raises KeyboardInterrupt; the second ends the process with 130 (`end_process`), whatever
+    the process was waiting for; afterwards Python's handler is back."""
+    ended = []
+    monkeypatch.setattr(paper, "end_process", ended.append)
+    stop, lock = threading.Event(), threading.RLock()
+    with paper.ctrl_c(stop, lock):
+        for press in (1, 2):
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+            assert stop.is_set() and ended == [130] * (press - 1)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@pytest.mark.parametrize("presses", [1, pytest.param(2, marks=pytest.mark.integration)])
+def test_paper_command_stops_at_ctrl_c_within_seconds(tmp_path, presses):
+    """``python -m sweeps.paper`` in a fresh interpreter, interrupted (SIGINT, once or twice
+    0.3 s apart) as soon as its first of four controllers compiles (``--jobs 1``): it exits
+    with 130 within seconds (it took two minutes, the queued controllers compiling, and a
+    second Ctrl-C killed it with SIGSEGV or SIGABRT), without a crash, its folder describing
+    this run."""
+    out = tmp_path / "res"
+    _earlier_run(out)
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)
+    log = tmp_path / "stdout"
+    # a child inherits an ignored SIGINT, a handler is reset to Python's: the command's own
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with open(log, "w") as f:
+            p = subprocess.Popen([sys.executable, "-m", "sweeps.paper", *PAPER_ARGV,
+                                  "--controllers", "full,gravity,none", "--out", str(out)],
+                                 env=env, cwd=ROOT, stdout=f, stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    try:
+        t0 = time.monotonic()
+        while "4 controllers, 1 at a time" not in log.read_text():  # the progress bar
+            assert p.poll() is None and time.monotonic() - t0 < 300, p.stderr.read()[-3000:]
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        for _ in range(presses):
+            p.send_signal(signal.SIGINT)
+            time.sleep(0.3)
+        err = p.communicate(timeout=60)[1]
+        took = time.monotonic() - t0
+    finally:
+        p.kill()
+    assert p.returncode == 130 and took < 5, (p.returncode, took, err[-3000:])
+    for crash in ("Traceback", "terminate called", "FATAL", "Fatal Python error"):
+        assert crash not in err, err[-3000:]
+    assert "(summary.json: complete false)" in err
+    _this_run(out, ["ct", "lwpr-full", "lwpr-gravity", "lwpr-none"])
 
 
 # ----------------------------------------------------------------------------- paper: divergence
