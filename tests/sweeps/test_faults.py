@@ -1,9 +1,11 @@
-"""Bad input and faults in `sweeps` (issue 15): each is refused or flagged in plain words, before
-any work, and nothing else changes. A catalogue: every case is (input, expected error or flag).
+"""Bad input and faults in `sweeps` (issues 15 and 37): each is refused or flagged in plain words,
+before any work, and nothing else changes. A catalogue: every case is (input, expected error or
+flag).
 
-Fast cases call the validation and file functions directly; the closed-loop run of
-`sweeps.paper` is ``slow`` and the two-process sweep is ``integration`` (both excluded by
-default).
+Fast cases call the validation and file functions directly (Ctrl-C by a SIGINT to this process,
+the controllers faked); one Ctrl-C of ``python -m sweeps.paper`` in a fresh interpreter (about
+11 s) runs by default; the closed-loop run of `sweeps.paper` is ``slow``, two Ctrl-C's of the
+command and the two-process sweep are ``integration`` (excluded by default).
 """
 
 import json
