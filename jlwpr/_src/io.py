@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import make_config
+from .params import make_config, make_params
 from .state import LWPRState, empty_search, init
 from .store import empty_store
 
@@ -27,14 +29,13 @@ def _field_leaves(state: LWPRState) -> list[tuple[str, int]]:
 
 
 def _target(path: str | os.PathLike) -> str:
-    """The file ``save`` writes (``.npz`` appended as numpy does); refuses a directory."""
+    """The file ``save`` writes: ``path`` itself; refuses a directory or a missing folder."""
     p = os.fspath(path)
     if os.path.isdir(p):
         raise ValueError(f"save: {p!r} is a directory; give a file name such as {p!r}/model.npz")
-    if not p.endswith(".npz"):
-        p += ".npz"
-    if os.path.isdir(p):
-        raise ValueError(f"save: {p!r} is a directory")
+    folder = os.path.dirname(os.path.abspath(p))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"save: the folder {folder!r} of {p!r} does not exist")
     return p
 
 
@@ -46,11 +47,13 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
     partial one.
 
     Args:
-      path: file name (``.npz`` is appended if missing, as numpy does).
+      path: file name, written as given (`load` reads it by the same name; ``.npz`` is the
+        usual suffix, not added).
       state: the model (possibly with leading batch axes on its leaves).
 
     Raises:
       ValueError: if ``path`` is an existing directory.
+      FileNotFoundError: if its folder does not exist.
     """
     target = _target(path)
     cfg = state.config
@@ -79,8 +82,26 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
         raise
 
 
+#: what numpy raises for a damaged archive (truncated, edited, a member missing or corrupt)
+_DAMAGED = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
 def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
     p = os.fspath(path)
+    if not os.path.exists(p):
+        raise FileNotFoundError(f"load: no such file {p!r}")
+    try:
+        return _read_archive(p)
+    except ValueError:
+        raise
+    except _DAMAGED as err:
+        raise ValueError(f"{p!r} is not a readable jlwpr model file (damaged or truncated: "
+                         f"{type(err).__name__}: {err})") from err
+
+
+def _read_archive(p: str) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """The metadata and leaves of the archive ``p`` (ValueError, or numpy's own error where
+    the archive is damaged)."""
     try:
         f = np.load(p, allow_pickle=False)
     except (OSError, ValueError, EOFError) as err:
@@ -99,7 +120,10 @@ def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
         version = meta.get("format_version")
         if version not in (1, 2, 3, FORMAT_VERSION):
             raise ValueError(f"unsupported jlwpr file format {version}")
-        leaves = [f[f"leaf_{i:04d}"] for i in range(meta["n_leaves"])]
+        n = meta.get("n_leaves")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0 or "config" not in meta:
+            raise ValueError(f"{p!r} is not a jlwpr model file (bad __meta__ record)")
+        leaves = [f[f"leaf_{i:04d}"] for i in range(n)]
     return meta, leaves
 
 
@@ -120,8 +144,10 @@ def load(path: str | os.PathLike) -> LWPRState:
       The model.
 
     Raises:
-      ValueError: on a file that is not a jlwpr model, an unknown format version, a model in
-        float64 while JAX's x64 mode is off, or a structure mismatch.
+      ValueError: on a file that is not a jlwpr model or is damaged (truncated, edited), an
+        unknown format version, a model in float64 while JAX's x64 mode is off, a structure
+        mismatch, or hyperparameters out of their ranges (`make_params`'s checks).
+      FileNotFoundError: if there is no such file.
     """
     meta, leaves = _read(path)
     version = meta["format_version"]
@@ -173,7 +199,24 @@ def load(path: str | os.PathLike) -> LWPRState:
                     f"{name}: leaf shape/dtype mismatch: {a.shape} {a.dtype} vs {t_shape}"
                 )
         out.append(jax.tree_util.tree_unflatten(t_def, [jnp.asarray(a) for a in got]))
-    return LWPRState(*out)
+    state = LWPRState(*out)
+    _check_loaded_params(path, state)
+    return state
+
+
+def _check_loaded_params(path: str | os.PathLike, state: LWPRState) -> None:
+    """Validate every model's hyperparameters in a loaded state (a file edited by hand),
+    as `make_params` validates them, or ValueError naming the file."""
+    cfg = state.config
+    leaves = {k: np.asarray(v, np.float64) for k, v in state.params._asdict().items()}
+    batch = leaves["w_gen"].shape
+    for idx in np.ndindex(batch):
+        one = {k: v[idx] for k, v in leaves.items() if k != "init_M"}
+        try:
+            make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, **one)
+        except ValueError as err:
+            which = f" (model {idx})" if batch else ""
+            raise ValueError(f"{os.fspath(path)!r}: invalid hyperparameters{which}: {err}") from err
 
 
 def _fits(got: list[np.ndarray], t_leaves: list) -> bool:
