@@ -159,7 +159,8 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
     def run(model: Robot, params: LoopParams, state: LoopState, ref: Reference):
         full = make_prior(model, "full")
         if cfg.controller == "lwpr":
-            learner = jlwpr.with_prior(None, make_prior(model, cfg.prior), mode=cfg.mode)
+            learner = jlwpr.with_prior(None, make_prior(model, cfg.prior), mode=cfg.mode,
+                                       fixed_sizes=True)
 
         def body(carry: LoopState, r):
             q_d, qd_d, qdd_d = r

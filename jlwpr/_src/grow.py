@@ -129,6 +129,44 @@ def at_limits(state: LWPRState) -> LWPRState:
     return resize(state, capacity=K, max_reg=R, active_size=int(A))
 
 
+def at_ceilings(cfg) -> bool:
+    """Whether a model's sizes are its ceilings (so that it never needs to grow)."""
+    K, R, A = _ceilings(cfg)
+    return cfg.capacity == K and cfg.max_reg == R and cfg.top_k == A
+
+
+def check_traced(state: LWPRState, caller: str, *, allocates: bool = False) -> None:
+    """Refuse a run inside ``jit``/``vmap``/``scan`` that would not give the eager call's model.
+
+    A traced run cannot grow, so it computes the eager result only at the model's ceilings
+    (a run that grows equals a run started at its ceilings). ``allocates``: the caller resizes
+    the model to its ceilings itself (`fit`), which needs a capacity ceiling; otherwise the
+    model must already be there (`at_limits`).
+
+    Raises:
+      ValueError: saying what to call instead, while the function is being traced (before
+        anything runs).
+    """
+    cfg = state.config
+    eager = (f"call {caller} outside jit/vmap (it compiles its own chunks and grows the model "
+             "between them; a batch of models fits eagerly as one: jlwpr.fit(states, X, Y))")
+    if cfg.capacity_limit is None:
+        raise ValueError(
+            f"{caller} inside jit/vmap/scan: a traced model cannot grow, and this one has no "
+            f"capacity ceiling (it holds {cfg.capacity} RF slots per output now and would grow "
+            f"eagerly, so the traced run would refuse RFs the eager one keeps). Either {eager}, "
+            "or give it a ceiling, init(..., capacity=N), "
+            + ("which a traced fit allocates" if allocates
+               else "and allocate it before tracing: state = jlwpr.at_limits(state)"))
+    if not allocates and not at_ceilings(cfg):
+        K, R, A = _ceilings(cfg)
+        raise ValueError(
+            f"{caller} inside jit/vmap/scan: a traced model cannot grow, and this one is below "
+            f"its ceilings (capacity {cfg.capacity} of {K}, max_reg {cfg.max_reg} of {R}, "
+            f"active_size {cfg.top_k} of {A}). Allocate them before tracing, "
+            f"state = jlwpr.at_limits(state), or {eager}")
+
+
 def _host(a: Any) -> np.ndarray:
     """``a`` as a numpy array on this process, gathered from every process when it is sharded
     over several (a sweep run with ``jax.distributed``; every process must call this)."""
@@ -272,6 +310,14 @@ def _with_search_size(state: LWPRState, size: int) -> LWPRState:
     return state._replace(search=search, config=cfg)
 
 
+def check_chunk(chunk: Any) -> int:
+    """``chunk`` (samples per compiled chunk of a `fit`), or ValueError if it is not an
+    integer >= 1."""
+    if isinstance(chunk, bool) or not isinstance(chunk, int | np.integer) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    return int(chunk)
+
+
 def is_traced(*trees: Any) -> bool:
     """Whether any leaf is a tracer (inside ``jit``/``vmap``, where sizes cannot grow)."""
     return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(trees))
@@ -300,7 +346,8 @@ def fit_chunked(
             xs = jnp.concatenate([xs, jnp.zeros((n - m,) + xs.shape[1:], xs.dtype)])
             ys = jnp.concatenate([ys, jnp.zeros((n - m,) + ys.shape[1:], ys.dtype)])
         state, yp = run_growing(lambda s, xs=xs, ys=ys, v=valid: chunk_fn(s, xs, ys, v), state)
-        outs.append(yp[:m])
+        outs.append(yp[..., :m, :])  # (batch..., rows, n_out)
     if not outs:
-        return state, jnp.zeros((0, state.config.n_out), state.params.w_gen.dtype)
-    return state, jnp.concatenate(outs)
+        shape = jnp.shape(state.n_data) + (0, state.config.n_out)
+        return state, jnp.zeros(shape, state.params.w_gen.dtype)
+    return state, jnp.concatenate(outs, axis=-2)

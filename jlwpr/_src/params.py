@@ -204,6 +204,18 @@ def check_input_array(name: str, x: Any) -> None:
         raise ValueError(f"{name} must be a real numeric array, got dtype {dt}")
 
 
+def sample_bound(dtype: Any) -> float:
+    """The largest magnitude a normalised input or target may have: √max / 2¹⁶ of the dtype
+    (2.8e14 in float32, 2.0e149 in float64), so that its square, summed over an RF's memory
+    (≲ 1/(1 − λ)) and times the metric's rates, stays finite."""
+    return float(np.sqrt(np.finfo(np.dtype(dtype)).max)) * 2.0**-16
+
+
+def within_bound(v: jax.Array) -> jax.Array:
+    """Whether every entry of ``v`` is finite and within `sample_bound` (a scalar bool)."""
+    return jnp.all(jnp.abs(v) <= sample_bound(v.dtype))
+
+
 def as_input(cfg: LWPRConfig, x: Any, dtype: Any) -> jax.Array:
     """One raw input x as a (n_in,) array of the state's dtype, or ValueError."""
     check_input_array("x", x)
@@ -238,6 +250,15 @@ def as_stream(cfg: LWPRConfig, X: Any, Y: Any, dtype: Any) -> tuple[jax.Array, j
             f"and {Y.shape}"
         )
     return X, Y
+
+
+def check_cutoff(cutoff: Any) -> None:
+    """Raise ValueError unless a concrete prediction ``cutoff`` lies in [0, 1) (an activation
+    is at most 1, so a cutoff of 1 or more, or NaN, would ignore every RF and predict 0);
+    a traced one passes (it is a sweep's value)."""
+    if _is_tracer(cutoff):
+        return
+    _scalar("cutoff", cutoff, 0.0, 1.0, False, True)
 
 
 def _real(name: str, v: Any) -> np.ndarray:
@@ -414,6 +435,13 @@ def check_params(params: LWPRParams, cfg: LWPRConfig) -> None:
     make_params(cfg.n_in, cfg.n_out, diag_only=cfg.diag_only, **p)
 
 
+def check_size(name: str, v: Any, lo: int) -> int:
+    """``v`` as a size (an integer >= ``lo``, not a bool), or ValueError naming ``name``."""
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    return int(v)
+
+
 def check_active_block(v: Any) -> int:
     """``v`` as a valid `LWPRConfig.active_block`: 0, or an integer ≥ 2 (the first block holds
     the two most active RFs)."""
@@ -436,12 +464,10 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
     if unknown:
         raise ValueError(f"unknown LWPR option(s): {sorted(unknown)}")
 
-    def _int(name: str, v: Any, lo: int) -> int:
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-        return int(v)
-
-    c = LWPRConfig(n_in=_int("n_in", n_in, 1), n_out=_int("n_out", n_out, 1), **fields)
+    for name in ("diag_only", "meta", "update_D", "linear_cache"):
+        if name in fields and not isinstance(fields[name], bool | np.bool_):
+            raise ValueError(f"{name} must be True or False, got {fields[name]!r}")
+    c = LWPRConfig(n_in=check_size("n_in", n_in, 1), n_out=check_size("n_out", n_out, 1), **fields)
     n_in = c.n_in
     kernel = str(c.kernel).lower()
     if kernel not in KERNELS:
@@ -452,22 +478,22 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
         raise ValueError(
             f"metric_optimizer must be one of {METRIC_OPTIMIZERS}, got {c.metric_optimizer!r}"
         )
-    max_reg = n_in if fields.get("max_reg") is None else _int("max_reg", c.max_reg, 1)
-    reg_limit = n_in if fields.get("reg_limit") is None else _int("max_reg", c.reg_limit, 1)
+    max_reg = n_in if fields.get("max_reg") is None else check_size("max_reg", c.max_reg, 1)
+    reg_limit = n_in if fields.get("reg_limit") is None else check_size("max_reg", c.reg_limit, 1)
     for v in (max_reg, reg_limit):
         if v > n_in:
             raise ValueError(f"max_reg must be <= n_in = {n_in}, got {v}")
     c = dataclasses.replace(
         c,
         kernel=kernel,
-        capacity=_int("capacity", c.capacity, 2),
+        capacity=check_size("capacity", c.capacity, 2),
         max_reg=max_reg,
         reg_limit=reg_limit,
-        active_size=_int("active_size", c.active_size, 2),
+        active_size=check_size("active_size", c.active_size, 2),
         capacity_limit=None if c.capacity_limit is None
-        else _int("capacity_limit", c.capacity_limit, 2),
-        active_limit=None if c.active_limit is None else _int("active_limit", c.active_limit, 2),
-        search_size=_int("search_size", c.search_size, 0),
+        else check_size("capacity_limit", c.capacity_limit, 2),
+        active_limit=None if c.active_limit is None else check_size("active_limit", c.active_limit, 2),
+        search_size=check_size("search_size", c.search_size, 0),
         active_block=check_active_block(c.active_block),
         diag_only=bool(c.diag_only),
         meta=bool(c.meta),

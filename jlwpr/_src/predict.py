@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from . import active as active_lib
 from . import grow, kernels
-from .params import LWPRConfig, check_input_array
+from .params import LWPRConfig, check_cutoff, check_input_array
 from .rf import RFState, project, used_directions
 from .state import LWPRState
 from .store import RFStore, fields, layout, store_distances, take_rows
@@ -285,6 +285,7 @@ def predict(
     """
     cfg = state.config
     check_input_array("x", x)
+    check_cutoff(cutoff)
     x = jnp.asarray(x)
     if x.shape[-1:] != (cfg.n_in,) or x.ndim not in (1, 2):
         raise ValueError(f"x must have shape ({cfg.n_in},) or (B, {cfg.n_in}), got {x.shape}")

@@ -22,12 +22,12 @@ from . import active as active_lib
 from . import create_prune, grow, kernels
 from . import search as search_lib
 from .learner import Learner
-from .params import as_input, as_sample, as_stream
+from .params import as_input, as_sample, as_stream, check_cutoff
 from .predict import Prediction, predict_one, predict_store, slot_sums, weighted_mean
 from .rf import make_rf
 from .state import LWPRState
 from .store import store_distances
-from .update import scan_valid, update_impl
+from .update import scan_valid, update_impl, usable
 
 Prior = Callable[[jax.Array], jax.Array]
 MODES = ("taylor", "residual")
@@ -136,6 +136,7 @@ def with_prior(
     *,
     mode: str = "taylor",
     jacobian: str = "jacfwd",
+    fixed_sizes: bool = False,
 ) -> Learner:
     """The learner, started from a prior model f̂ (paper eq. 8, Fig. 1) or learning its residual.
 
@@ -158,6 +159,12 @@ def with_prior(
       prior: a pure JAX function x -> y, (n_in,) -> (n_out,), or None.
       mode: ``"taylor"`` or ``"residual"``.
       jacobian: ``"jacfwd"`` (default) or ``"jacrev"`` for the Taylor slope.
+      fixed_sizes: inside ``jit``/``vmap``/``scan``, run at the state's sizes and count what
+        does not fit (``n_refused``, ``n_saturated``, ``n_capped``), for a caller that grows
+        the model between its traced chunks itself (`jlwpr.run_growing`, as the closed loop
+        does). By default a traced ``update``, ``fit`` or creating ``predict`` needs the
+        model at its ceilings and refuses one below them, as `jlwpr.update` does
+        (`grow.check_traced`): it could not grow as the eager call does.
 
     Returns:
       A :class:`Learner` whose ``predict(state, x, *, cutoff=0.0, conf=False)`` takes one
@@ -169,27 +176,53 @@ def with_prior(
         raise ValueError(f"jacobian must be one of {tuple(JACOBIANS)}, got {jacobian!r}")
     if prior is not None and not callable(prior):
         raise ValueError("prior must be a callable x -> y or None")
+    if not isinstance(fixed_sizes, bool):
+        raise ValueError(f"fixed_sizes must be True or False, got {fixed_sizes!r}")
     static = dict(prior=prior, mode=mode, jacobian=jacobian)
+    creates = prior is not None and mode == "taylor"  # a prediction may create RFs
+
+    def traced(state: LWPRState, caller: str, *trees: Any, allocates: bool = False) -> bool:
+        """Whether the call is traced; a traced one is refused where it could not grow as
+        the eager call does (unless ``fixed_sizes``)."""
+        if not grow.is_traced(state, *trees):
+            return False
+        if not fixed_sizes:
+            grow.check_traced(state, caller, allocates=allocates)
+        return True
 
     def predict(state: LWPRState, x: Any, *, cutoff: Any = 0.0, conf: bool = False):
         # the search's candidates hold every RF with w > 0.001 (and every one that decides a
         # creation): a prediction may use them when its cutoff is known to be at least that
+        check_cutoff(cutoff)
         search = (state.config.uses_search and not grow.is_traced(cutoff)
                   and float(cutoff) >= SEARCH_CUTOFF)
 
         def run(s):
             return _predict(s, x, cutoff, conf=conf, search=search, **static)
 
-        return run(state) if grow.is_traced(state, x, cutoff) else grow.run_growing(run, state)
+        if not creates or traced(state, "the prior learner's predict", x, cutoff):
+            return run(state)
+        return grow.run_growing(run, state)
 
     def update(state: LWPRState, x: Any, y: Any) -> tuple[LWPRState, jax.Array]:
         def run(s):
             return _update(s, x, y, **static)
 
-        return run(state) if grow.is_traced(state, x, y) else grow.run_growing(run, state)
+        if traced(state, "the prior learner's update", x, y):
+            return run(state)
+        return grow.run_growing(run, state)
 
     def fit(state: LWPRState, X: Any, Y: Any, *, chunk: int = grow.DEFAULT_CHUNK):
-        return _fit(state, X, Y, chunk=chunk, **static)
+        X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
+
+        def chunk_fn(s, xs, ys, v):
+            return _fit_chunk(s, xs, ys, v, **static)
+
+        if traced(state, "the prior learner's fit", X, Y, allocates=True):
+            if not fixed_sizes:
+                state = grow.at_limits(state)
+            return chunk_fn(state, X, Y, jnp.ones(X.shape[0], bool))
+        return grow.fit_chunked(chunk_fn, state, X, Y, grow.check_chunk(chunk))
 
     def no_init(*args: Any, **kwargs: Any) -> LWPRState:
         raise ValueError("this learner was built without a base learner: "
@@ -247,26 +280,29 @@ def _update_impl(state, x, y, *, prior, mode, jacobian):
     x, y = as_sample(cfg, x, y, state.params.w_gen.dtype)
     if prior is None:
         return update_impl(state, x, y)
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    ok = usable(state.params, x, y)  # the update's own test: it skips a sample that fails it
     if mode == "taylor":
-        # the creation check and the update both at x̂ when finite (a non-finite sample creates
-        # nothing and the update sees x̂ = 0); the creation is this mode's, so the reference's
+        # the creation check and the update both at x̂ when usable (a sample the update skips
+        # creates nothing and the update sees x̂ = 0); the creation is this mode's, so the reference's
         # template rule never adds here
-        xn = jnp.where(finite, x, 0.0) / state.params.norm_in
+        xn = jnp.where(ok, x, 0.0) / state.params.norm_in
         if cfg.uses_search:  # the candidates serve the check and then the update's active set
             store = state.store
-            state, qmin = _searched(state, xn, finite, lambda cand: jnp.min(cand.q, axis=1),
+            state, qmin = _searched(state, xn, ok, lambda cand: jnp.min(cand.q, axis=1),
                                     lambda: jnp.min(store_distances(cfg, store, xn), axis=1))
-            state = _create(state, x, xn, qmin, prior, jacobian, allow=finite)[0]
+            state = _create(state, x, xn, qmin, prior, jacobian, allow=ok)[0]
             return update_impl(state, x, y, add=False)
         # one distance pass serves the creation check and the update
         q = store_distances(cfg, state.store, xn)
         state, slot, written, _ = _create(state, x, xn, jnp.min(q, axis=1), prior, jacobian,
-                                          allow=finite)
+                                          allow=ok)
         q = _at_new(q, slot, written)
         return update_impl(state, x, y, q, add=False)
-    mean = _prior_value(prior, jnp.where(finite, x, 0.0), cfg.n_out)
-    state, yp = update_impl(state, x, y - mean)
+    # an output whose prior value is not finite cannot learn its residual from this sample:
+    # it leaves the sample (counted in n_rejected), and the other outputs learn from it
+    mean = _prior_value(prior, jnp.where(ok, x, 0.0), cfg.n_out)
+    defined = jnp.isfinite(mean)
+    state, yp = update_impl(state, x, jnp.where(defined, y - mean, 0.0), outputs=defined)
     return state, yp + mean
 
 
@@ -278,15 +314,3 @@ _predict = jax.jit(_predict_impl, static_argnames=_STATIC)
 _update = jax.jit(_update_impl, static_argnames=_STATIC[:3])
 _fit_chunk = jax.jit(_fit_chunk_impl, static_argnames=_STATIC[:3])
 
-
-def _fit(state, X, Y, *, chunk=grow.DEFAULT_CHUNK, **static):
-    """`update` over a stream in compiled chunks, growing the model between them (as
-    `jlwpr.fit`; inside ``jit``/``vmap``, one scan at the model's limits)."""
-    X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
-
-    def chunk_fn(s, xs, ys, v):
-        return _fit_chunk(s, xs, ys, v, **static)
-
-    if grow.is_traced(state, X, Y):
-        return chunk_fn(grow.at_limits(state), X, Y, jnp.ones(X.shape[0], bool))
-    return grow.fit_chunked(chunk_fn, state, X, Y, chunk)

@@ -61,6 +61,14 @@ def tree_where(pred: jax.Array, a: Any, b: Any) -> Any:
     return jax.tree_util.tree_map(f, a, b)
 
 
+def finite_leaves(rf: Any, lead: int) -> jax.Array:
+    """Whether every float of each RF in ``rf`` (an `RFState`, or any pytree, with ``lead``
+    leading axes) is finite, shape of those axes."""
+    ok = [jnp.all(jnp.isfinite(a), axis=tuple(range(lead, a.ndim)))
+          for a in jax.tree_util.tree_leaves(rf) if jnp.issubdtype(a.dtype, jnp.floating)]
+    return jnp.stack(ok).all(0)
+
+
 def new_opt_state(
     cfg: LWPRConfig, params: LWPRParams, M: jax.Array, alpha: jax.Array | None
 ) -> Any:

@@ -4,14 +4,24 @@ config; `init` (docs/algorithm.md §1, §2, §8; ``docs/growth.md``)."""
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from .params import DEFAULTS, LWPRConfig, LWPRParams, check_params, make_config, make_params
+from .params import (
+    DEFAULTS,
+    LWPRConfig,
+    LWPRParams,
+    check_dtype,
+    check_params,
+    check_size,
+    make_config,
+    make_params,
+)
 from .rf import RFState, with_linear_models
-from .store import RFStore, empty_store, layout
+from .store import RFStore, empty_store, layout, slot_bytes
 
 BLOCK = 32  #: slots per box of the search's index (`jlwpr._src.search`).
 
@@ -50,14 +60,19 @@ class LWPRState(NamedTuple):
     store: RFStore  #: packed RFs, leading axis n_out·K_max (output-major).
     params: LWPRParams  #: numeric hyperparameters (array leaves).
     n_data: jax.Array  #: () int32, accepted samples.
-    n_skipped: jax.Array  #: () int32, samples skipped because x or y was not finite.
+    #: () int32, samples skipped because x or y was not finite or, normalised, beyond
+    #: `params.sample_bound` (its squares would overflow the dtype).
+    n_skipped: jax.Array
     n_refused: jax.Array  #: (n_out,) int32, RFs refused because the capacity was full (at its
     #: limit; a non-finite RF is counted in ``n_rejected``).
     n_pruned: jax.Array  #: (n_out,) int32, pruned RFs.
     n_saturated: jax.Array  #: (n_out,) int32, updates whose active set was full (see deviations).
     n_capped: jax.Array  #: (n_out,) int32, updates in which an RF needed a PLS direction
     #: beyond ``max_reg``.
-    n_rejected: jax.Array  #: (n_out,) int32, new RFs rejected because their model was not finite.
+    #: (n_out,) int32, what was not finite and so not kept: new RFs whose model was not
+    #: finite, RF updates that gave a non-finite value (the RF keeps its state before the
+    #: sample), and samples whose residual-mode prior value was not finite in that output.
+    n_rejected: jax.Array
     search: Search  #: the box index of the update's search for its active set.
     config: LWPRConfig  #: static shapes and switches.
 
@@ -135,6 +150,9 @@ def init(
     """
     hyper = {k: v for k, v in options.items() if k in DEFAULTS}
     switches = {k: v for k, v in options.items() if k not in DEFAULTS}
+    for name, v in (("capacity", capacity), ("max_reg", max_reg), ("active_size", active_size)):
+        if v is not None:
+            check_size(name, v, 2 if name != "max_reg" else 1)
     limits = make_config(n_in, n_out, capacity_limit=capacity, reg_limit=max_reg,
                          active_limit=active_size, capacity=2, max_reg=1, active_size=2,
                          **switches)
@@ -154,8 +172,10 @@ def init(
             raise ValueError("pass either params= or hyperparameter keywords, not both")
         check_params(params, cfg)
         if dtype is not None:
-            params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
+            dt = check_dtype(dtype)
+            params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), params)
     dt = jnp.result_type(params.w_gen)
+    _check_store_fits(limits, dt.itemsize)
     zi = jnp.zeros((), jnp.int32)
     zo = jnp.zeros((n_out,), jnp.int32)
     return LWPRState(
@@ -171,6 +191,36 @@ def init(
         search=empty_search(cfg, dt),
         config=cfg,
     )
+
+
+def _check_store_fits(limits: LWPRConfig, itemsize: int) -> None:
+    """Refuse a capacity ceiling whose store could not be allocated: beyond the int32 slot
+    indices, or larger than this machine's memory at the ceilings (`jlwpr.at_limits`, which a
+    traced run allocates)."""
+    K = limits.capacity_limit
+    if K is None:
+        return
+    slots = limits.n_out * K
+    if slots >= 2**31:
+        raise ValueError(f"capacity = {K} gives n_out × capacity = {slots} RF slots, beyond the "
+                         "int32 slot indices (2**31)")
+    need = slots * slot_bytes(dataclasses.replace(limits, max_reg=limits.max_directions),
+                              itemsize)
+    have = _memory_bytes()
+    if have and need > have:
+        raise ValueError(
+            f"capacity = {K} would need {need / 1e9:.3g} GB for the store at its ceiling "
+            f"({limits.n_out} output(s) × {K} slots × {need // slots} bytes), more than this "
+            f"machine's memory ({have / 1e9:.3g} GB); give a smaller capacity, or None to "
+            "grow without a ceiling")
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory in bytes (0 where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def num_rfs(state: LWPRState) -> jax.Array:

@@ -94,6 +94,14 @@ def layout(cfg: LWPRConfig) -> Layout:
     return Layout(treedef=treedef, fields=tuple(fields))
 
 
+def slot_bytes(cfg: LWPRConfig, itemsize: int) -> int:
+    """Bytes of one RF slot of a store for ``cfg`` with floats of ``itemsize`` bytes."""
+    width = {b: 0 for b in RFStore._fields}
+    for f in layout(cfg).fields:
+        width[f.block] += math.prod(f.shape)
+    return (width["f"] + width["c"] + width["D"] + width["lin"]) * itemsize + 4 * width["i"]
+
+
 @functools.cache
 def fields(cfg: LWPRConfig) -> RFState:
     """The :class:`Field` of every RF leaf, as an :class:`RFState` of fields (static)."""

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 from . import active as active_lib
 from . import create_prune, grow, kernels, metric, pls
 from . import search as search_lib
-from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream
-from .rf import RFState, linear_model, make_rf, tree_where
+from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream, within_bound
+from .rf import RFState, finite_leaves, linear_model, make_rf, tree_where
 from .state import LWPRState, Search
 from .store import RFStore, layout, put_rows, take_rows
 
@@ -24,6 +24,7 @@ class Flags(NamedTuple):
     pruned: jax.Array  #: an RF was pruned.
     saturated: jax.Array  #: more RFs had w > 0.001 than the active set holds.
     capped: jax.Array  #: an updated RF needed a PLS direction beyond ``max_reg``.
+    restored: jax.Array  #: (n_out,) int32: RF updates not kept, as they gave a non-finite value.
 
 
 def update_rf(
@@ -75,7 +76,8 @@ def update_store(
     Args:
       cfg, params: configuration and hyperparameters.
       store: packed RFs, leading axis n_out·K (output-major).
-      x: (N,) normalised input; y: (n_out,) normalised targets ŷ; ok: accept the sample.
+      x: (N,) normalised input; y: (n_out,) normalised targets ŷ; ok: accept the sample,
+        () or per output (n_out,).
       q: optional (n_out, K) distances of all slots at x (+inf where empty), when the caller
         has them.
       add: apply the reference's creation rule (static; False when the caller creates RFs
@@ -92,7 +94,8 @@ def update_store(
     lay = layout(cfg)
     O, A = cfg.n_out, cfg.top_k
     H = min(A, cfg.active_block) if cfg.active_block else A
-    act, search = active_lib.find_active(cfg, params, store, x, ok, q, search)
+    ok = jnp.broadcast_to(ok, (O,))
+    act, search = active_lib.find_active(cfg, params, store, x, jnp.any(ok), q, search)
     live = jnp.isfinite(act.q)
     w, dwdq, ddwdqdq = (jnp.where(live, k, 0.0)
                         for k in kernels.kernel(jnp.where(live, act.q, 0.0), cfg.kernel))
@@ -106,19 +109,21 @@ def update_store(
 
     if H < A:  # the rest of the active set, as far as the sample activates it; first, so that
         # the loop is the last reader of the store it is given and updates it in place
-        store, rest, rest_capped = _update_rest(
-            cfg, params, store, x, y, ok & (tail(w) > 0.001), tail(read), tail(write),
-            (tail(w), tail(dwdq), tail(ddwdqdq)), jnp.repeat(jnp.arange(O), A - H))
+        store, rest, rest_capped, rest_restored = _update_rest(
+            cfg, params, store, x, y, jnp.repeat(ok, A - H) & (tail(w) > 0.001), tail(read),
+            tail(write), (tail(w), tail(dwdq), tail(ddwdqdq)), jnp.repeat(jnp.arange(O), A - H))
     sub = lay.unpack(take_rows(store, head(read)))
     new, yp_rf, capped = _update_rows(cfg, params, sub, x, jnp.repeat(y, H),
                                       (head(w), head(dwdq), head(ddwdqdq)))
-    upd = ok & (head(w) > 0.001)
+    upd, restored = _kept(jnp.repeat(ok, H) & (head(w) > 0.001), new)
     new = tree_where(upd, new, sub)
     sums = _weighted(upd & new.trustworthy, head(w), yp_rf, jnp.repeat(jnp.arange(O), H), O)
     capped = jnp.any((upd & capped).reshape(O, H), axis=1)
+    restored = jnp.sum(restored.reshape(O, H), axis=1, dtype=jnp.int32)
     if H < A:
         sums = jax.tree_util.tree_map(jnp.add, sums, rest)
         capped = capped | rest_capped
+        restored = restored + rest_restored
     edits = create_prune.add_or_prune(cfg, params, store, new, lay.pack(new, store.f.dtype),
                                       head(read), w[:, :H], x, y, ok, add)
     sw, swy = sums
@@ -135,8 +140,16 @@ def update_store(
             search = search_lib.note_rows(cfg, search, edits.slot, edits.written,
                                           edits.new_rows.c, edits.new_rows.D)
     flags = Flags(refused=edits.refused, pruned=edits.pruned, saturated=ok & (act.n_above > A),
-                  capped=capped)
+                  capped=capped, restored=restored)
     return store, yp, flags, search
+
+
+def _kept(upd: jax.Array, new: RFState) -> tuple[jax.Array, jax.Array]:
+    """(kept, restored): of the RFs ``upd`` to update, those whose updated ``new`` rows are all
+    finite, and those that are not (an overflow there would poison the RF for good: it keeps
+    its state before the sample instead)."""
+    finite = finite_leaves(new, 1)
+    return upd & finite, upd & ~finite
 
 
 def _update_rows(cfg, params, rows: RFState, x, y, kern) -> tuple[RFState, jax.Array, jax.Array]:
@@ -160,7 +173,8 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
 
     These RFs are neither templates nor pruned (those are entries 0 and 1), and their rows
     are disjoint from the first blocks' and from a new RF's, so the order of the writes does
-    not matter. Returns (store', (Σ w, Σ w ŷ_k) per output, capped per output).
+    not matter. Returns (store', (Σ w, Σ w ŷ_k) per output, capped per output, restored
+    updates per output (`_kept`)).
     """
     lay = layout(cfg)
     B, O, n = cfg.active_block, cfg.n_out, read.shape[0]
@@ -170,7 +184,7 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
     zero = jnp.zeros((O,), x.dtype)
 
     def body(carry):
-        b, store, sw, swy, capped = carry
+        b, store, sw, swy, capped, restored = carry
         e = jax.lax.dynamic_slice(order, (b * B,), (B,))
         on = e >= 0
         e = jnp.maximum(e, 0)
@@ -178,17 +192,26 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
         sub = lay.unpack(take_rows(store, read[e]))
         w = kern[0][e]
         new, yp_rf, cap = _update_rows(cfg, params, sub, x, y[o], tuple(k[e] for k in kern))
+        on, bad = _kept(on, new)
         store = put_rows(store, jnp.where(on, write[e], oob), lay.pack(new, store.f.dtype),
                          drop=True)
         s = _weighted(on & new.trustworthy, w, yp_rf, o, O)
-        hit = (o[:, None] == jnp.arange(O)[None, :]) & (on & cap)[:, None]
-        return b + 1, store, sw + s[0], swy + s[1], capped | jnp.any(hit, 0)
+        each = o[:, None] == jnp.arange(O)[None, :]
+        return (b + 1, store, sw + s[0], swy + s[1], capped | jnp.any(each & (on & cap)[:, None], 0),
+                restored + jnp.sum(each & bad[:, None], 0, dtype=jnp.int32))
 
     count = jnp.sum(upd, dtype=jnp.int32)
-    _, store, sw, swy, capped = jax.lax.while_loop(
+    _, store, sw, swy, capped, restored = jax.lax.while_loop(
         lambda c: c[0] * B < count, body,
-        (jnp.zeros((), jnp.int32), store, zero, zero, jnp.zeros((O,), bool)))
-    return store, (sw, swy), capped
+        (jnp.zeros((), jnp.int32), store, zero, zero, jnp.zeros((O,), bool),
+         jnp.zeros((O,), jnp.int32)))
+    return store, (sw, swy), capped, restored
+
+
+def usable(params: LWPRParams, x: jax.Array, y: jax.Array) -> jax.Array:
+    """Whether the raw sample (x, y) is one the learner may take: finite and, normalised,
+    within `params.sample_bound` (beyond it its squares would overflow the RF statistics)."""
+    return within_bound(x / params.norm_in) & within_bound(y / params.norm_out)
 
 
 def update_impl(
@@ -197,27 +220,38 @@ def update_impl(
     y: Any,
     q: jax.Array | None = None,
     add: bool = True,
+    outputs: jax.Array | None = None,
 ) -> tuple[LWPRState, jax.Array]:
-    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`)."""
+    """Un-jitted body of :func:`update` (``q``, ``add``: as in :func:`update_store`).
+
+    ``outputs``: optional (n_out,) bool, the outputs that may learn from the sample (the
+    prior learner's residual mode: not those whose prior value is not finite); the others
+    leave it and count it in ``n_rejected``.
+    """
     cfg, p = state.config, state.params
     x, y = as_sample(cfg, x, y, p.w_gen.dtype)
-    ok = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    ok = usable(p, x, y)
     xn = jnp.where(ok, x, 0.0) / p.norm_in
     yn = jnp.where(ok, y, 0.0) / p.norm_out
+    each = ok if outputs is None else ok & outputs
     use_search = cfg.uses_search and q is None
     store, yp, fl, search = update_store(
-        cfg, p, state.store, xn, yn, ok, q, add, state.search if use_search else None
+        cfg, p, state.store, xn, yn, each, q, add, state.search if use_search else None
     )
     i32 = jnp.int32
+    n_rejected = state.n_rejected + fl.restored
+    if outputs is not None:
+        n_rejected = n_rejected + (ok & ~outputs).astype(i32)
     state = state._replace(
         store=store,
         search=search if use_search else search_lib.invalidate(state.search),
-        n_data=state.n_data + ok.astype(i32),
+        n_data=state.n_data + jnp.any(each).astype(i32),
         n_skipped=state.n_skipped + (~ok).astype(i32),
         n_refused=state.n_refused + fl.refused.astype(i32),
         n_pruned=state.n_pruned + fl.pruned.astype(i32),
         n_saturated=state.n_saturated + fl.saturated.astype(i32),
         n_capped=state.n_capped + fl.capped.astype(i32),
+        n_rejected=n_rejected,
     )
     return state, yp * p.norm_out
 
@@ -227,8 +261,10 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
 
     Each output's RF set is updated independently. A sample with a non-finite entry in x or y
     is skipped and counted in ``n_skipped``; the state is otherwise unchanged. Called eagerly,
-    the model grows when the update needs it (``docs/growth.md``); inside ``jit`` it keeps its
-    sizes (allocate them first with `jlwpr.at_limits` or `jlwpr.resize`).
+    the model grows when the update needs it (``docs/growth.md``). Inside ``jit``, ``vmap`` or
+    ``scan`` it cannot grow, so it runs only on a model at its ceilings (a capacity given to
+    `init`, allocated by `jlwpr.at_limits`), where it gives the eager result; a model below
+    them is refused while tracing (`grow.check_traced`).
 
     Args:
       state: the model.
@@ -241,6 +277,7 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
     """
     x, y = as_sample(state.config, x, y, state.params.w_gen.dtype)  # raise before tracing
     if grow.is_traced(state, x, y):
+        grow.check_traced(state, "jlwpr.update")
         return _update(state, x, y)
     return grow.run_growing(lambda s: _update(s, x, y), state)
 
@@ -256,15 +293,26 @@ def fit(
     Called eagerly, the samples run as jitted ``lax.scan`` s of ``chunk`` samples, and the
     model grows between them (``docs/growth.md``): its capacity, active set and PLS depth
     follow what it needs, up to the limits given to `init`, and the result is that of a model
-    allocated at those limits. Inside ``jit`` or ``vmap`` sizes cannot change: the model is
-    resized to its limits (`grow.at_limits`) and run as one scan, its active set updated as
-    one vectorised block (``active_block=0``: a loop over blocks would select the whole store
-    at every trip under ``vmap``); the model returned keeps its own ``active_block``, so an
-    eager update after a jitted `fit` takes its blocks again.
+    allocated at those limits.
+
+    A batch of models (a state whose leaves have a leading axis, e.g. ``jax.vmap(lambda p:
+    jlwpr.init(n_in, n_out, params=p))(P)`` over stacked hyperparameters) fits eagerly too:
+    one compiled, vmapped chunk for the batch, whose sizes grow together, so each model is
+    the one its own `fit` gives (a hyperparameter sweep). Its active sets are then updated as
+    one vectorised block and the search for them is off (under ``vmap`` both would cost every
+    model the batch's largest work; results do not change).
+
+    Inside ``jit`` or ``vmap`` sizes cannot change, so a traced `fit` runs at the model's
+    ceilings: it resizes the model to them (`grow.at_limits`) and runs one scan, which gives
+    the eager result. A model without a capacity ceiling is refused while tracing (it would
+    stay at its allocation and refuse the RFs an eager fit keeps). The active set is updated
+    as one vectorised block (``active_block=0``); the model returned keeps its own
+    ``active_block``, so an eager update after a jitted `fit` takes its blocks again.
 
     Args:
-      state: the model.
-      X: (T, n_in) inputs; Y: (T, n_out) targets ((T,) accepted for n_out = 1).
+      state: the model, or a batch of models (one leading axis).
+      X: (T, n_in) inputs; Y: (T, n_out) targets ((T,) accepted for n_out = 1); a batch of
+        models shares them.
       chunk: samples per compiled chunk (one compilation per chunk length and size; the last
         chunk is padded, and a shorter stream runs as one chunk padded to the next power of
         two: the padding rows are skipped).
@@ -273,14 +321,23 @@ def fit(
       (state', Yp): the final model and the (T, n_out) a-posteriori predictions.
     """
     X, Y = as_stream(state.config, X, Y, state.params.w_gen.dtype)
+    block = state.config.active_block
     if grow.is_traced(state, X, Y):  # perhaps under vmap: the active set in one update
-        block = state.config.active_block
+        grow.check_traced(state, "jlwpr.fit", allocates=True)
         state = grow.resize(grow.at_limits(state), active_block=0)
         state, Yp = fit_chunk(state, X, Y, jnp.ones(X.shape[0], bool))
         return grow.resize(state, active_block=block), Yp  # how it ran, not what it is
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    return grow.fit_chunked(fit_chunk, state, X, Y, chunk)
+    chunk = grow.check_chunk(chunk)
+    batch = jnp.ndim(state.n_data)
+    if batch == 0:
+        return grow.fit_chunked(fit_chunk, state, X, Y, chunk)
+    if batch > 1:
+        raise ValueError(f"fit takes one model or a batch with one leading axis; this state's "
+                         f"counters have {batch} batch axes")
+    state = grow.resize(state, active_block=0, search_size=0)
+    state, Yp = grow.fit_chunked(_fit_batch_chunk, state, X, Y, chunk)
+    return grow.resize(state, active_block=block), Yp
+
 
 
 def scan_valid(step, state: Any, X: jax.Array, Y: jax.Array, valid: jax.Array):
@@ -296,13 +353,16 @@ def scan_valid(step, state: Any, X: jax.Array, Y: jax.Array, valid: jax.Array):
     return jax.lax.scan(body, state, (X, Y, valid))
 
 
-@jax.jit
-def fit_chunk(
+def fit_chunk_impl(
     state: LWPRState, X: jax.Array, Y: jax.Array, valid: jax.Array
 ) -> tuple[LWPRState, jax.Array]:
     """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``
-    (`scan_valid`)."""
+    (`scan_valid`), at the state's sizes (what does not fit is counted)."""
     return scan_valid(update_impl, state, X, Y, valid)
+
+
+fit_chunk = jax.jit(fit_chunk_impl)
+_fit_batch_chunk = jax.jit(jax.vmap(fit_chunk_impl, in_axes=(0, None, None, None)))
 
 
 @functools.partial(jax.jit, static_argnames=("output",))

@@ -205,7 +205,7 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
     T = {s: stream.x[s].shape[1] for s in task.stages}
     L = _cut(T)
     var = {s: np.var(np.asarray(stream.y[s]).reshape(-1, n), axis=0) for s in task.stages}
-    learner = jlwpr.with_prior(None, make_prior(exp.model, prior), mode=mode)
+    learner = jlwpr.with_prior(None, make_prior(exp.model, prior), mode=mode, fixed_sizes=True)
 
     def sample(st: jlwpr.LWPRState, xy):
         st, pred = learner.predict(st, xy[0])
