@@ -128,6 +128,92 @@ def test_nan_prior_rejects_only_its_output_and_poisons_nothing(trained):
         assert np.all(np.isfinite(np.asarray(yq.mean)))
 
 
+def test_a_batch_of_models_fits_eagerly_as_its_single_runs():
+    """The documented sweep: a batch of models over stacked hyperparameters, fitted eagerly,
+    grows together and gives each configuration's single run (RF counts, predictions). Under
+    jax.vmap one configuration stayed at its 64 starting slots."""
+    ps, P = _stacked_params()
+    X, Y = _cross(3000)
+    S, Yp = jlwpr.fit(jax.vmap(lambda p: jlwpr.init(2, 1, params=p))(P), X, Y)
+    q = np.random.default_rng(1).uniform(-1, 1, (200, 2))
+    mean = jax.vmap(lambda s: jlwpr.predict(s, q).mean)(S)
+    assert S.config.active_block == jlwpr.init(2).config.active_block
+    for i, p in enumerate(ps):
+        s, yp = jlwpr.fit(jlwpr.init(2, 1, params=p), X, Y)
+        np.testing.assert_array_equal(jlwpr.num_rfs(S)[i], jlwpr.num_rfs(s))
+        np.testing.assert_array_equal(S.n_refused[i], s.n_refused)
+        np.testing.assert_allclose(Yp[i], yp, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(mean[i], jlwpr.predict(s, q).mean, rtol=1e-9, atol=1e-12)
+    assert int(jlwpr.num_rfs(S)[2, 0]) > 64  # the one that stayed at 64 under vmap
+
+
+def test_residual_prior_nan_in_one_output_leaves_the_other_learning():
+    """Residual mode with a prior that is NaN in output 0: output 1 learns as with a finite
+    prior, output 0 counts each sample in n_rejected, and nothing is counted as bad data
+    (before: no RF in either output and n_skipped 200)."""
+    X, Y = _cross(200)
+    Y2 = np.stack([Y, X[:, 1]], 1)
+    nan0 = jlwpr.with_prior(jlwpr.lwpr(2, 2), lambda x: jnp.stack([jnp.nan * x[0], x[1]]),
+                            mode="residual")
+    ok = jlwpr.with_prior(jlwpr.lwpr(2, 2), lambda x: jnp.stack([0.0 * x[0], x[1]]),
+                          mode="residual")
+    s, _ = nan0.fit(nan0.init(), X, Y2)
+    r, _ = ok.fit(ok.init(), X, Y2)
+    np.testing.assert_array_equal(s.n_rejected, [200, 0])
+    assert int(s.n_skipped) == 0 and int(s.n_data) == 200
+    assert int(jlwpr.num_rfs(s)[0]) == 0 and int(jlwpr.num_rfs(s)[1]) > 0
+    np.testing.assert_array_equal(jlwpr.num_rfs(s)[1], jlwpr.num_rfs(r)[1])
+    q = jnp.asarray(X[:20])
+    np.testing.assert_allclose(jax.vmap(lambda x: nan0.predict(s, x)[1].mean[1])(q),
+                               jax.vmap(lambda x: ok.predict(r, x)[1].mean[1])(q), rtol=1e-12)
+
+
+def _float32_stream():
+    X, _ = _cross(600)
+    return X.astype(np.float32), np.sin(3 * X[:, 0]).astype(np.float32)
+
+
+def test_a_target_beyond_the_dtype_is_skipped_and_counted():
+    """One finite y = 1e38 in a float32 stream is skipped and counted like a NaN: the model
+    equals the one fitted without it (it was taken, and its RFs' statistics overflowed)."""
+    X, Y = _float32_stream()
+    s0 = jlwpr.init(2, 1, dtype="float32")
+    clean, _ = jlwpr.fit(s0, X, Y)
+    Xb, Yb = np.insert(X, 300, X[300], 0), np.insert(Y, 300, np.float32(1e38))
+    hit, _ = jlwpr.fit(s0, Xb, Yb)
+    assert_only(clean, hit, n_skipped=1)
+
+
+@pytest.fixture
+def no_sample_bound(monkeypatch):
+    """The learner without its bound on a sample's size (the second line of defence alone);
+    JAX's caches are cleared so that programs traced with and without it are not shared."""
+    from jlwpr._src import params as params_lib
+
+    jax.clear_caches()
+    monkeypatch.setattr(params_lib, "sample_bound", lambda dtype: float("inf"), raising=False)
+    yield
+    monkeypatch.undo()
+    jax.clear_caches()
+
+
+def test_an_rf_update_that_overflows_is_restored_not_kept(no_sample_bound):
+    """Without the bound, y = 1e38 is learnt, and the updates after it overflow: each such
+    update is restored and counted in n_rejected, and every live RF stays finite (before, two
+    RFs kept infinite statistics for good). The model is not sound for all that (the sample's
+    finite effects are absurd): the bound is what keeps it so."""
+    X, Y = _float32_stream()
+    s, _ = jlwpr.fit(jlwpr.init(2, 1, dtype="float32"), X[:300], Y[:300])
+    s, _ = jlwpr.update(s, X[300], np.float32(1e38))
+    s, _ = jlwpr.fit(s, X[301:], Y[301:])
+    assert int(s.n_rejected[0]) > 0 and int(s.n_skipped) == 0
+    live = np.asarray(s.rfs.active[0])
+    for leaf in jax.tree_util.tree_leaves(s.rfs):
+        a = np.asarray(leaf)[0][live]
+        if np.issubdtype(a.dtype, np.floating):
+            assert np.all(np.isfinite(a))
+
+
 # --- IDBD memory terms (meta=True) -----------------------------------------------------------
 
 
@@ -224,6 +310,26 @@ def _prior_x(method):
     return learner.fit(s, x[None], y[None])
 
 
+def _prior(**kw):
+    return jlwpr.with_prior(jlwpr.lwpr(2, **kw), lambda x: x[:1])
+
+
+def _growing():
+    """The issue's learner: on the cross data it grows far beyond its 64 starting slots."""
+    return jlwpr.lwpr(2, 1, init_D=400.0, w_gen=0.2)
+
+
+def _cross(n):
+    X = np.random.default_rng(0).uniform(-1, 1, (n, 2))
+    return X, np.max([np.exp(-10 * X[:, 0] ** 2), np.exp(-50 * X[:, 1] ** 2),
+                      1.25 * np.exp(-5 * (X ** 2).sum(1))], 0)
+
+
+def _stacked_params(values=((0.1, 25.0, 100.0), (0.2, 50.0, 250.0), (0.3, 400.0, 500.0))):
+    ps = [jlwpr.make_params(2, 1, w_gen=w, init_D=d, init_alpha=a) for w, d, a in values]
+    return ps, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
+
+
 REJECTED = [
     ("w_gen string", lambda _: jlwpr.init(2, w_gen="0.1"), "w_gen must be a number"),
     ("init_D string", lambda _: jlwpr.init(2, init_D="25"), "init_D must be a number"),
@@ -238,6 +344,35 @@ REJECTED = [
     ("params of float16", lambda _: jlwpr.init(2, params=jax.tree_util.tree_map(
         lambda a: a.astype(jnp.float16), jlwpr.make_params(2))), "too narrow"),
     ("save into a directory", _save_into_directory, "is a directory"),
+    ("params with dtype float16", lambda _: jlwpr.init(2, params=jlwpr.make_params(2),
+                                                       dtype="float16"), "too narrow"),
+    ("meta a string", lambda _: jlwpr.init(2, meta="no"), "meta must be True or False"),
+    ("diag_only a number", lambda _: jlwpr.init(2, diag_only=0), "diag_only must be True"),
+    ("capacity 0 by its name", lambda _: jlwpr.init(2, capacity=0), "^capacity must be an"),
+    ("capacity beyond memory", lambda _: jlwpr.init(2, capacity=10**9), "GB for the store"),
+    ("capacity beyond int32", lambda _: jlwpr.init(2, 3, capacity=10**9), "int32"),
+    ("predict cutoff NaN", lambda _: jlwpr.predict(jlwpr.init(2), jnp.zeros(2),
+                                                   cutoff=float("nan")), "cutoff must be"),
+    ("predict cutoff 2", lambda _: jlwpr.predict(jlwpr.init(2), jnp.zeros((3, 2)), cutoff=2),
+     r"cutoff must lie in \[0.0, 1.0\)"),
+    ("prior predict cutoff 1", lambda _: _prior().predict(_prior().init(), jnp.zeros(2),
+                                                          cutoff=1.0), "cutoff must lie in"),
+    ("prior fit chunk -1", lambda _: _prior().fit(_prior().init(), jnp.zeros((4, 2)),
+                                                  jnp.zeros(4), chunk=-1), "chunk must be"),
+    ("prior fit chunk 0", lambda _: _prior().fit(_prior().init(), jnp.zeros((4, 2)),
+                                                 jnp.zeros(4), chunk=0), "chunk must be"),
+    ("jit fit, no ceiling", lambda _: jax.jit(_growing().fit)(_growing().init(), *_cross(50)),
+     "no capacity ceiling"),
+    ("jit update, no ceiling", lambda _: jax.jit(_growing().update)(
+        _growing().init(), jnp.zeros(2), jnp.zeros(1)), "no capacity ceiling"),
+    ("jit update, below ceilings", lambda _: jax.jit(jlwpr.update)(
+        jlwpr.init(2, capacity=100), jnp.zeros(2), jnp.zeros(1)), "below its ceilings"),
+    ("vmap fit, no ceiling", lambda _: jax.vmap(lambda p: jlwpr.fit(
+        jlwpr.init(2, params=p), *_cross(50)))(_stacked_params()[1]), "no capacity ceiling"),
+    ("prior jit update, no ceiling", lambda _: jax.jit(_prior().update)(
+        _prior().init(), jnp.zeros(2), jnp.zeros(1)), "no capacity ceiling"),
+    ("prior jit predict, below ceilings", lambda _: jax.jit(_prior(capacity=100).predict)(
+        _prior(capacity=100).init(), jnp.zeros(2)), "below its ceilings"),
     ("prior predict complex x", lambda _: _prior_x("predict"), "x must be real"),
     ("prior update complex y", lambda _: _prior_x("update"), "y must be real"),
     ("prior fit complex X", lambda _: _prior_x("fit"), "X must be real"),
@@ -281,11 +416,52 @@ def test_save_is_atomic(tmp_path, trained, monkeypatch):
     assert_only(trained, jlwpr.load(path))
 
 
-def test_save_appends_npz_and_replaces(tmp_path, trained):
+def test_save_writes_the_name_given_and_replaces(tmp_path, trained):
+    """``save("m")`` writes ``m`` (it wrote ``m.npz``, which ``load("m")`` then did not find)."""
     jlwpr.save(tmp_path / "m", jlwpr.init(2, 2))
     jlwpr.save(tmp_path / "m", trained)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]
-    assert_only(trained, jlwpr.load(tmp_path / "m.npz"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+    assert_only(trained, jlwpr.load(tmp_path / "m"))
+
+
+def test_save_into_a_missing_folder_names_the_folder(tmp_path, trained):
+    with pytest.raises(FileNotFoundError) as err:
+        jlwpr.save(tmp_path / "nowhere" / "m.npz", trained)
+    assert str(tmp_path / "nowhere") in str(err.value) and ".jlwpr-" not in str(err.value)
+    assert not (tmp_path / "nowhere").exists()
+
+
+def _damaged(tmp_path, trained, how):
+    """A saved model damaged: truncated, a leaf removed, or a hyperparameter edited."""
+    path = tmp_path / "m.npz"
+    jlwpr.save(path, trained)
+    if how == "truncated":
+        raw = path.read_bytes()
+        path.write_bytes(raw[: len(raw) // 2])
+        return path
+    with np.load(path) as f:
+        z = dict(f)
+    meta = json.loads(str(z["__meta__"]))
+    owner = [name for name, n in meta["fields"] for _ in range(n)]
+    if how == "leaf removed":
+        del z["leaf_0003"]
+    else:
+        name, value = how.split(" = ")
+        i = owner.index("params") + jlwpr.LWPRParams._fields.index(name)
+        z[f"leaf_{i:04d}"] = np.asarray(float(value), z[f"leaf_{i:04d}"].dtype)
+    np.savez(path, **z)
+    return path
+
+
+@pytest.mark.parametrize("how,match", [
+    ("truncated", "damaged or truncated"), ("leaf removed", "damaged or truncated"),
+    ("w_gen = nan", "w_gen must be finite"), ("w_gen = -5", r"w_gen must lie in \(0"),
+    ("init_lambda = 2", "init_lambda must lie in")])
+def test_load_refuses_a_damaged_or_edited_file_with_a_value_error(tmp_path, trained, how, match):
+    """Truncated or edited files raised zipfile.BadZipFile or KeyError, and edited
+    hyperparameters loaded unchecked (a NaN w_gen then creates no RF, -5 one per sample)."""
+    with pytest.raises(ValueError, match=match):
+        jlwpr.load(_damaged(tmp_path, trained, how))
 
 
 def _not_a_model(tmp_path, kind):
@@ -297,7 +473,8 @@ def _not_a_model(tmp_path, kind):
     elif kind == "npz":
         np.savez(p, a=np.zeros(3))
     else:
-        np.savez(p, __meta__=np.asarray(json.dumps(dict(library="other", format_version=2))))
+        with open(p, "wb") as f:  # a file object: numpy appends no .npz
+            np.savez(f, __meta__=np.asarray(json.dumps(dict(library="other", format_version=2))))
     return p
 
 
@@ -369,13 +546,16 @@ def test_load_float64_with_x64_off_says_so(tmp_path, trained):
     code = (
         "import sys, jax, jlwpr\n"
         "assert not jax.config.jax_enable_x64\n"
-        "try:\n"
-        "    jlwpr.load(sys.argv[1])\n"
-        "except ValueError as e:\n"
-        "    print(e)\n"
+        "for act in (lambda: jlwpr.load(sys.argv[1]),\n"
+        "            lambda: jlwpr.init(2, params=jlwpr.make_params(2), dtype='float64')):\n"
+        "    try:\n"
+        "        act()\n"
+        "        print('accepted')\n"
+        "    except ValueError as e:\n"
+        "        print(e)\n"
     )
     msg = run_python(code, str(path))
-    assert "float64" in msg and "x64 mode is off" in msg
+    assert "accepted" not in msg and msg.count("x64 mode") == 2, msg
 
 
 # --- the outputs split over devices ---------------------------------------------------------

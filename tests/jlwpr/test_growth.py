@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jlwpr
+from jlwpr._src.update import fit_chunk
 from tests.jlwpr.datasets import CONFIGS, cross_data
 
 SIZES = ("capacity", "max_reg", "active_size")
@@ -77,10 +78,11 @@ def test_withheld_directions_are_counted(stream4):
     assert int(s.n_capped[0]) > 0
 
 
-def test_traced_fit_runs_at_its_limits_and_counts():
-    """Inside jit a model cannot grow: it runs at its limits, and with no capacity limit at its
-    allocation, counting the refusals (nothing silent). It updates the whole active set at
-    once, and the model it returns keeps its blocks for the eager updates after it."""
+def test_traced_fit_runs_at_its_limits_or_refuses():
+    """Inside jit a model cannot grow: it runs at its limits, which gives the eager model;
+    with no capacity limit it is refused while tracing (it would stay at its allocation and
+    refuse RFs). It updates the whole active set at once, and the model it returns keeps its
+    blocks for the eager updates after it."""
     X, Y = cross_data("B", 1)
     X, Y = X[:1500], Y[:1500]
     s0 = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
@@ -89,10 +91,16 @@ def test_traced_fit_runs_at_its_limits_and_counts():
     assert traced.config.active_block == s0.config.active_block == 8
     _assert_states_equal(traced, jlwpr.fit(s0, X, Y)[0])
     unlimited = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0})
-    small, _ = jax.jit(jlwpr.fit)(unlimited, X, Y)
+    with pytest.raises(ValueError, match="no capacity ceiling"):
+        jax.jit(jlwpr.fit)(unlimited, X, Y)
     grown, _ = jlwpr.fit(unlimited, X, Y)
-    assert small.config.capacity == 64 and int(small.n_refused[0]) > 0
     assert grown.config.capacity > 64 and int(grown.n_refused[0]) == 0
+
+
+def at_its_sizes(s, X, Y):
+    """One compiled chunk at the model's sizes, counting what does not fit (the chunk that
+    `run_growing` reruns)."""
+    return fit_chunk(s, X, Y, jnp.ones(len(X), bool))
 
 
 def test_a_burst_of_rfs_grows_in_one_rerun():
@@ -103,7 +111,7 @@ def test_a_burst_of_rfs_grows_in_one_rerun():
     X, Y = cross_data("B", 1)
     X, Y = X[:1500], Y[:1500]
     s0 = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0})  # no capacity limit
-    fit = jax.jit(jlwpr.fit)  # traced: runs at the capacity it is given
+    fit = at_its_sizes
     tried = []
 
     def chunk(s):
@@ -126,7 +134,7 @@ def test_capacity_grows_after_a_chunk_for_the_next_one():
     from jlwpr._src.grow import run_growing
 
     X, Y = cross_data("B", 1)
-    fit = jax.jit(jlwpr.fit)  # traced: runs at the capacity it is given
+    fit = at_its_sizes
     kept_full = grew = 0
     for init_D, n in ((100.0, 250), (50.0, 100)):  # a burst that grows; a store that fills up
         s = jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": init_D})
