@@ -98,9 +98,10 @@ def test_traced_fit_runs_at_its_limits_or_refuses():
 
 
 def at_its_sizes(s, X, Y):
-    """One compiled chunk at the model's sizes, counting what does not fit (the chunk that
-    `run_growing` reruns)."""
-    return fit_chunk(s, X, Y, jnp.ones(len(X), bool))
+    """One compiled chunk at the model's capacity (its PLS depth and active set at their
+    ceilings), counting the refused RFs: the chunk that `run_growing` reruns with room."""
+    Y = jnp.asarray(Y).reshape(len(X), -1)
+    return fit_chunk(jlwpr.at_limits(s), jnp.asarray(X), Y, jnp.ones(len(X), bool))
 
 
 def test_a_burst_of_rfs_grows_in_one_rerun():
