@@ -5,8 +5,8 @@
 - ``--controllers full,gravity-residual``: LWPR controllers, each a prior kind of
   `dynamics.make_prior` with the suffix ``-residual`` for the residual mode (the paper's mode,
   eq. 8's Taylor RFs, is the default);
-- ``--plant``, ``--friction`` (eq. 9's reading, `sweeps.settings`), ``--config``, ``--out``
-  (`check_out`).
+- ``--plant``, ``--friction`` (eq. 9's reading, `sweeps.settings`), ``--sample`` (the learning
+  sample's acceleration, docs/experiment.md §5), ``--config``, ``--out`` (`check_out`).
 
 Nothing here imports JAX at module level: the commands configure it before it starts.
 """
@@ -38,6 +38,16 @@ def add_plant_and_friction(p: argparse.ArgumentParser) -> None:
                    help="reading of the paper's friction (eq. 9) for the robot, the priors and "
                         "CT: rtb (RTB's rne, |G| Tc and G^2 B at the joint), eq9 (RTB's Tc and B "
                         "as they stand), none; overrides the --config file's (default there: rtb)")
+
+
+def add_sample(p: argparse.ArgumentParser) -> None:
+    from sweeps.settings import SAMPLES
+
+    p.add_argument("--sample", choices=SAMPLES, default=None,
+                   help="the learning sample's acceleration (docs/experiment.md §5): observed "
+                        "trains at (q, qd, qdd_obs) -> u, desired at the prediction's query "
+                        "(q, qd, qdd_d) -> u (eq. 2 read literally); overrides the --config "
+                        "file's (default there: observed)")
 
 
 def split_controller(name: str) -> tuple[str, str]:
@@ -100,14 +110,16 @@ def check_out(path: str) -> None:
 
 
 def settings(args):
-    """The `Settings` of ``--config`` with ``--friction`` over the file's, checked.
+    """The `Settings` of ``--config`` with ``--friction`` and ``--sample`` over the file's,
+    checked.
 
     Raises:
       InputError: naming the file, on a bad setting.
     """
     from sweeps.settings import Settings
 
-    overrides = {"friction": args.friction} if args.friction else None
+    overrides = {k: getattr(args, k) for k in ("friction", "sample")
+                 if getattr(args, k, None) is not None} or None
     return Settings.from_json(args.config, overrides).check(args.config)
 
 

@@ -7,7 +7,9 @@ Each control step k (period ``dt_control``):
    `jlwpr.with_prior` (creating prior-initialised RFs where none is active, paper Fig. 1);
 3. u = u_ff + K_p e + K_d e_dot, held (zero-order hold) for ``dt_control / dt_plant`` plant steps
    (an inner scan);
-4. learning: LWPR is updated with the observed sample (q, qd, qdd_obs) -> u. ``qdd_source="plant"``
+4. learning: LWPR is updated with this step's sample -> u (`sample_input`): ``sample="observed"``
+   (default) at (q, qd, qdd_obs), ``sample="desired"`` at x* = (q, qd, qdd_d), the prediction's
+   own query (docs/experiment.md §5). ``qdd_source="plant"``
    (default) takes qdd_obs from the plant's acceleration at (q, qd, u), the start of the hold (an
    ideal accelerometer: brax's ``state.qdd`` of the first substep; the forward dynamics of the true
    robot for the native plant), so the sample is exact inverse dynamics of the plant;
@@ -34,6 +36,7 @@ from dynamics.plant import brax_plant, native_plant
 from dynamics.priors import make_prior
 from dynamics.robot import Robot
 from sweeps.control import Gains, learner_input, pd
+from sweeps.settings import SAMPLES
 
 DT_CONTROL = 1.0 / 400.0  #: control and learning period (s): the paper's 400 Hz.
 CONTROLLERS = ("ct", "lwpr")
@@ -55,6 +58,9 @@ class LoopConfig:
       qdd_source: ``"plant"`` or ``"diff"`` (module docstring).
       learn: update LWPR online.
       cutoff: prediction cutoff on the activation.
+      sample: the learning sample's acceleration, ``"observed"`` (q̈_obs) or ``"desired"``
+        (q̈_d: the update's input is the prediction's x*), `sample_input`; `Settings.sample`.
+        It does not enter `name` (one run has one reading; the tables' captions name it).
     """
 
     controller: str = "lwpr"
@@ -66,6 +72,7 @@ class LoopConfig:
     qdd_source: str = "plant"
     learn: bool = True
     cutoff: float = 0.0
+    sample: str = "observed"
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -74,6 +81,8 @@ class LoopConfig:
             raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
         if self.qdd_source not in ("plant", "diff"):
             raise ValueError(f"qdd_source must be 'plant' or 'diff', got {self.qdd_source!r}")
+        if self.sample not in SAMPLES:
+            raise ValueError(f"sample must be one of {SAMPLES}, got {self.sample!r}")
         r = self.dt_control / self.dt_plant
         if abs(r - round(r)) > 1e-9 or round(r) < 1:
             raise ValueError("dt_control must be a whole multiple of dt_plant")
@@ -122,6 +131,13 @@ class StepLog(NamedTuple):
     u_ff: jax.Array  #: (n,) feed-forward part.
     qdd: jax.Array  #: (n,) observed acceleration of the learning sample (``qdd_source``).
     n_rfs: jax.Array  #: (n_out,) live RFs per output after the step (0 for CT).
+
+
+def sample_input(sample: str, q, qd, qdd_obs, qdd_d) -> jax.Array:
+    """The input of the learning sample of reading ``sample`` (`LoopConfig.sample`):
+    (q, qd, qdd_obs) for ``observed``, (q, qd, qdd_d), the prediction's query x*, for
+    ``desired``. Its target is the applied torque u."""
+    return learner_input(q, qd, qdd_d if sample == "desired" else qdd_obs)
 
 
 def make_plant(robot: Robot, cfg: LoopConfig):
@@ -189,7 +205,8 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
                 qdd_obs = (ps1.qd - qd) / cfg.dt_control
             if cfg.controller == "lwpr":
                 if cfg.learn:
-                    lw, _ = learner.update(lw, learner_input(q, qd, qdd_obs), u)
+                    lw, _ = learner.update(lw, sample_input(cfg.sample, q, qd, qdd_obs, qdd_d),
+                                           u)
                 n_rfs = jlwpr.num_rfs(lw)
             else:
                 n_rfs = jnp.zeros((robot.n,), jnp.int32)

@@ -8,7 +8,10 @@ one stage) or the learner alone on a recorded CT stream (``--task stream``), all
 of a controller as one compiled ``vmap``, its configuration axis sharded over all JAX devices. Writes to ``--out`` (default
 ``results/sweep``): ``sweep.jsonl`` (resumable: rerunning skips what is there), ``sweep.csv``,
 ``sweep.json``, ``best_config.json`` (for ``python -m sweeps.paper --config``), heatmaps and the
-sensitivity plot. Details: `sweeps.sweep`.
+sensitivity plot. Details: `sweeps.sweep`. ``--sample observed|desired`` (the learning sample's
+acceleration, docs/experiment.md §5) is a base setting: every configuration learns from it, it
+is in the results' digest (a folder of one reading refuses the other) and in
+``best_config.json``.
 
 Example (27 configurations, slow stage of the quick protocol, native plant)::
 
@@ -93,6 +96,7 @@ def parse_args(argv=None):
                    help="comma-separated LWPR controllers, each swept: prior kinds (full, rbd, "
                         "gravity, none), suffix -residual for the residual mode (default: full)")
     cli.add_plant_and_friction(p)
+    cli.add_sample(p)
     p.add_argument("--w-gen", type=_floats, default=None, help=f"default {DEFAULT_GRID['w_gen']}")
     p.add_argument("--init-D", type=_init_Ds, default=None,
                    help=f"default {DEFAULT_GRID['init_D']}")

@@ -7,7 +7,9 @@ prior in the residual mode) on the slow then the fast asterisk for the training 
 ``table1.md/.csv/.json``, ``table2.*``, ``fig2_asterisk.png``, ``learning_curves_table{1,2}.png``,
 ``rfs.png``, ``summary.json`` (settings, runtimes, all per-cycle RMS curves, and ``shape``: for
 each claim of the paper whether it holds, ours and the paper's numbers, `sweeps.report.shape`).
-``--friction`` chooses the reading of the paper's friction (eq. 9), `sweeps.settings`.
+``--friction`` chooses the reading of the paper's friction (eq. 9), ``--sample`` that of the
+learning sample's acceleration (observed or desired, docs/experiment.md §5; both in
+`sweeps.settings`, named in ``summary.json`` and in every table's caption).
 
 Each learner runs the slow trajectory for the longer of the two tables' slow stages; the state
 after Table 1's slow stage is branched off for Table 1's fast stage, the slow run then continues
@@ -52,6 +54,7 @@ def parse_args(argv=None):
                         "comma-separated LWPR controllers, CT always runs: prior kinds (full, "
                         "rbd, gravity, none), suffix -residual for the residual mode")
     cli.add_plant_and_friction(p)
+    cli.add_sample(p)
     p.add_argument("--out", default="results", help="results folder (default: results/)")
     p.add_argument("--config", default=None, help="JSON file of settings (sweeps.settings)")
     p.add_argument("--jobs", type=int, default=None,
@@ -115,16 +118,29 @@ def start_outputs(out: str, protocols, summary: dict) -> None:
     report.write_json(os.path.join(out, "summary.json"), dict(summary, tables={}, diverged={}))
 
 
-def loop_configs(names, plant: str) -> list:
-    """CT, then the LWPR controllers ``names`` (`sweeps.cli.controller_names`) on ``plant``, as
-    `sweeps.closed_loop.LoopConfig`."""
+def loop_configs(names, plant: str, sample: str = "observed") -> list:
+    """CT, then the LWPR controllers ``names`` (`sweeps.cli.controller_names`) on ``plant``
+    learning from samples of the reading ``sample`` (`Settings.sample`), as
+    `sweeps.closed_loop.LoopConfig`. Their names do not depend on ``sample``."""
     from sweeps.closed_loop import LoopConfig
 
-    cfgs = [LoopConfig(controller="ct", plant=plant)]
+    cfgs = [LoopConfig(controller="ct", plant=plant, sample=sample)]
     for n in names:
         prior, mode = cli.split_controller(n)
-        cfgs.append(LoopConfig(controller="lwpr", prior=prior, mode=mode, plant=plant))
+        cfgs.append(LoopConfig(controller="lwpr", prior=prior, mode=mode, plant=plant,
+                               sample=sample))
     return cfgs
+
+
+TITLES = {"table1": "Table 1: full prior", "table2": "Table 2: gravity-only prior"}
+
+
+def table_title(table: str, sample: str = "observed") -> str:
+    """A table's caption: the paper's title and the learning sample's reading
+    (`sweeps.settings.SAMPLE_CAPTIONS`)."""
+    from sweeps.settings import SAMPLE_CAPTIONS
+
+    return f"{TITLES[table]}; {SAMPLE_CAPTIONS[sample]}"
 
 
 def write_outputs(out: str, protocols, results: dict, summary: dict) -> list[str]:
@@ -133,17 +149,18 @@ def write_outputs(out: str, protocols, results: dict, summary: dict) -> list[str
     from sweeps import report
     from sweeps.protocol import DIVERGE_DEG
 
-    titles = {"table1": "Table 1: full prior", "table2": "Table 2: gravity-only prior"}
+    sample = summary.get("sample", "observed")
     mds, rows_all, diverged = [], {}, {}
     for p in protocols:
         rows = report.table_rows(p.name, results[p.name], p)
         rows_all[p.name] = rows
-        mds.append(report.write_table(out, p.name, rows, titles[p.name]))
+        mds.append(report.write_table(out, p.name, rows, table_title(p.name, sample)))
         for r in rows:
             if r["status"] != "ok":
                 diverged.setdefault(r["controller"], f"{p.name}: {r['reason']}")
+    shape = report.shape(rows_all)
     summary.update(tables=rows_all, diverged=diverged, diverge_at_deg=DIVERGE_DEG,
-                   shape=report.shape(rows_all))
+                   shape=shape, shape_counts=report.shape_counts(shape))
     report.write_json(os.path.join(out, "summary.json"), summary)
     return mds
 
@@ -263,7 +280,7 @@ def run(args) -> dict:
     from sweeps.protocol import PROTOCOLS
 
     protocols = PROTOCOLS[args.protocol]
-    cfgs = loop_configs(cli.controller_names(args.controllers), args.plant)
+    cfgs = loop_configs(cli.controller_names(args.controllers), args.plant, settings.sample)
     got = Collected(results={p.name: {} for p in protocols})
     start_outputs(args.out, protocols,
                   summary_of(args, settings, cfgs, protocols, got, t_start, complete=False))
@@ -440,6 +457,7 @@ def summary_of(args, settings, cfgs, protocols, got: Collected, t_start: float,
         norm_in=np.asarray(exp.norm_in).tolist(), norm_out=np.asarray(exp.norm_out).tolist())
     return dict(
         protocol=args.protocol, plant=args.plant, friction=settings.friction,
+        sample=settings.sample,
         settings=settings.to_dict(), complete=complete,
         controllers=[c.name for c in cfgs], done=list(got.timing),
         protocols={p.name: dict(slow_train_s=p.slow_train_s, fast_train_s=p.fast_train_s,
@@ -489,12 +507,13 @@ def write_figures(out: str, exp, protocols, got: Collected) -> None:
 def print_summary(summary: dict) -> None:
     """The tables, the key ratios, the shape of the paper (`sweeps.report.shape`) and the
     runtimes."""
-    from sweeps.report import shape_lines
+    from sweeps.report import shape_count_line, shape_lines
 
     s = summary.get("settings")
     if s:
         print(f"friction {s['friction']}, omega {s['omega']:g} rad/s, zeta {s['zeta']:g}, "
-              f"{summary.get('protocol')} protocol, {summary.get('plant')} plant")
+              f"{summary.get('protocol')} protocol, {summary.get('plant')} plant, "
+              f"{s.get('sample', 'observed')} learning sample")
     for md in summary["markdown"]:
         print(md)
     for tname, rows in summary["tables"].items():
@@ -506,6 +525,7 @@ def print_summary(summary: dict) -> None:
     print("Shape of the paper (sweeps.report.shape):")
     for line in shape_lines(summary.get("shape", {})):
         print("  " + line)
+    print("  " + shape_count_line(summary.get("shape", {})))
     for name, t in summary["timing"].items():
         print(f"{name:<22} compile {t['compile_s']:6.1f} s  run {t['run_s']:7.1f} s  "
               f"{t['sim_s']:7.1f} sim-s  {t['realtime']:5.2f}x real time")

@@ -149,20 +149,23 @@ TABLE_FORMATS = ("md", "csv", "json")
 
 
 def write_table(out_dir: str, table: str, rows: list[dict], title: str) -> str:
-    """Write ``table.md``, ``table.csv`` and ``table.json``; return the Markdown."""
+    """Write ``table.md``, ``table.csv`` and ``table.json``; return the Markdown. The caption
+    ``title`` (`sweeps.paper.table_title`: the table and the learning sample's reading) heads
+    the Markdown and is the ``caption`` of every row of the JSON and the first column of the
+    CSV."""
     os.makedirs(out_dir, exist_ok=True)
     path = {ext: os.path.join(out_dir, f"{table}.{ext}") for ext in TABLE_FORMATS}
     md = markdown(table, rows, title)
     write_text(path["md"], md)
-    write_json(path["json"], rows)
+    write_json(path["json"], [dict(r, caption=title) for r in rows])
     n = len(rows[0]["rms"]) if rows else 6
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["controller", "stage", *[f"j{j + 1}" for j in range(n)], "avg",
+    w.writerow(["caption", "controller", "stage", *[f"j{j + 1}" for j in range(n)], "avg",
                 *[f"paper_j{j + 1}" for j in range(n)], "paper_avg", "status", "reason"])
     for r in rows:
         p = r["paper"] if r["paper"] is not None else [""] * (n + 1)
-        w.writerow([r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
+        w.writerow([title, r["controller"], r["row"], *[f"{v:.4f}" for v in r["rms"]],
                     f"{r['avg']:.4f}", *p, r.get("status", "ok").upper(), r.get("reason", "")])
     write_text(path["csv"], buf.getvalue())
     return md
@@ -252,6 +255,10 @@ def fig_rfs(path: str, rfs: dict[str, np.ndarray], dt: float, t_switch: dict[str
 CLOSE_RATIO = 1.5
 """[ours] "close": the full prior's fast error after training is at most this multiple of its
 slow error after training (paper: 0.68 / 0.60 = 1.13)."""
+CLEARLY_BEATS_RATIO = 0.95
+"""[ours] "clearly outperforms": the gravity prior after Table 2's slow training is at most this
+multiple of CT on slow (paper: 0.91 / 0.98 = 0.93 as printed; its joints' mean 0.60 / 0.98 =
+0.62)."""
 MUCH_WORSE_RATIO = 1.5
 """[ours] "much worse": the gravity prior's first fast cycle is at least this multiple of the full
 prior's (paper: 2.60 / 0.79 = 3.3; and the gravity prior's first slow cycle, 2.25 / 1.24 = 1.8)."""
@@ -289,11 +296,14 @@ def shape(tables: dict) -> dict[str, dict[str, Any]]:
         the first (``initial``) or a later one (``trained``).
 
     Returns:
-      claim -> ``{"claim": text, "holds": bool or None, "ours": {...}, "paper": {...}}`` (deg or
-      ratios). Table 1 is the full prior's protocol, Table 2 the gravity prior's; a comparison of
-      the two priors at one training time uses the table in which both had it. ``holds`` is None
-      when one of our numbers is non-finite (a diverged controller); claims whose controllers are
-      not in the tables are left out.
+      claim -> ``{"claim": text, "holds": bool or None, "verdict": ..., "ours": {...},
+      "paper": {...}}`` (deg or ratios). Table 1 is the full prior's protocol, Table 2 the
+      gravity prior's; a comparison of the two priors at one training time uses the table in
+      which both had it. ``holds`` is None when one of our numbers is non-finite (a diverged
+      controller); claims whose controllers are not in the tables are left out. ``verdict``
+      is ``holds``, ``fails``, ``better`` (it fails because ours is better than the paper: a
+      claim that the paper's method is worse than CT somewhere, where ours is not) or ``n/a``
+      (`VERDICTS`, counted by `shape_counts`).
     """
     t1, t2, full, grav = "table1", "table2", "lwpr-full", "lwpr-gravity"
 
@@ -302,11 +312,14 @@ def shape(tables: dict) -> dict[str, dict[str, Any]]:
 
     claims: dict[str, dict[str, Any]] = {}
 
-    def claim(key, text, ours, paper_vals, test):
+    def claim(key, text, ours, paper_vals, test, better=None):
         if any(v is None for v in ours.values()):
             return
         ok = all(np.isfinite(v) for v in ours.values())
-        claims[key] = dict(claim=text, holds=bool(test(ours)) if ok else None, ours=ours,
+        holds = bool(test(ours)) if ok else None
+        verdict = ("n/a" if holds is None else "holds" if holds else
+                   "better" if better is not None and better(ours) else "fails")
+        claims[key] = dict(claim=text, holds=holds, verdict=verdict, ours=ours,
                            paper=paper_vals)
 
     def learns(ctrl, table, traj):
@@ -361,16 +374,59 @@ def shape(tables: dict) -> dict[str, dict[str, Any]]:
           {"gravity": paper(t2, "fast", False), "full": paper(t1, "fast", False),
            "ratio": paper(t2, "fast", False) / paper(t1, "fast", False)},
           lambda d: d["ratio"] >= MUCH_WORSE_RATIO)
+    g_slow, ct2 = _ours(tables, t2, grav, "slow", True), _ours(tables, t2, "ct", "slow", False)
+    p_g, p_g_printed = paper(t2, "slow", True), float(PAPER[t2]["Slow, 150 s"][-1])
+    claim("gravity_beats_ct_slow",
+          f"after slow training the gravity prior clearly outperforms CT on slow (ratio <= "
+          f"{CLEARLY_BEATS_RATIO:g}; table2)",
+          {"gravity": g_slow, "ct": ct2,
+           "ratio": None if None in (g_slow, ct2) else g_slow / ct2},
+          {"gravity": p_g, "ct": _paper_avg(t2, "CT Controller"),
+           "ratio": p_g / _paper_avg(t2, "CT Controller"),
+           "ratio_printed": p_g_printed / _paper_avg(t2, "CT Controller")},
+          lambda d: d["ratio"] <= CLEARLY_BEATS_RATIO)
+    f_init = _ours(tables, t1, full, "slow", False)
+    claim("full_starts_worse_than_ct",
+          "the full prior's first slow cycle is not as good as CT (ratio > 1; table1)",
+          {"full": f_init, "ct": ct,
+           "ratio": None if None in (f_init, ct) else f_init / ct},
+          {"full": paper(t1, "slow", False), "ct": p_ct,
+           "ratio": paper(t1, "slow", False) / p_ct},
+          lambda d: d["ratio"] > 1.0, better=lambda d: d["ratio"] <= 1.0)
     return claims
 
 
+VERDICTS = ("holds", "fails", "better", "n/a")
+"""The verdicts of a claim of `shape`; ``better``: it fails because ours is better."""
+
+
+def shape_counts(claims: dict[str, dict[str, Any]]) -> dict[str, int]:
+    """How many claims of `shape` have each verdict (`VERDICTS`)."""
+    got = [_verdict(c) for c in claims.values()]
+    return {v: got.count(v) for v in VERDICTS}
+
+
+def _verdict(c: dict[str, Any]) -> str:
+    """A claim's verdict (a claim of an older ``summary.json`` has ``holds`` only)."""
+    return c.get("verdict") or {True: "holds", False: "fails", None: "n/a"}[c["holds"]]
+
+
 def shape_lines(claims: dict[str, dict[str, Any]]) -> list[str]:
-    """The verdicts of `shape` as text, one line per claim."""
+    """The verdicts of `shape` as text, one line per claim: ``holds``, ``FAILS``, ``BETTER``
+    (it fails because ours is better than the paper) or ``n/a``."""
 
     def fmt(d):
         return ", ".join(f"{k} {v:.3f}" if v is not None and np.isfinite(v) else f"{k} -"
                          for k, v in d.items())
 
-    word = {True: "holds", False: "FAILS", None: "n/a  "}
-    return [f"{word[c['holds']]}  {c['claim']}: ours {fmt(c['ours'])}; paper {fmt(c['paper'])}"
-            for c in claims.values()]
+    word = {"holds": "holds ", "fails": "FAILS ", "better": "BETTER", "n/a": "n/a   "}
+    return [f"{word[_verdict(c)]}  {c['claim']}: ours {fmt(c['ours'])}; paper "
+            f"{fmt(c['paper'])}" for c in claims.values()]
+
+
+def shape_count_line(claims: dict[str, dict[str, Any]]) -> str:
+    """The summary of `shape_counts`, e.g. ``12 claims: 8 hold, 3 fail, 1 better (fails
+    because ours is better than the paper), 0 n/a``."""
+    n = shape_counts(claims)
+    return (f"{len(claims)} claims: {n['holds']} hold, {n['fails']} fail, {n['better']} better "
+            f"(fails because ours is better than the paper), {n['n/a']} n/a")

@@ -49,6 +49,16 @@ OMEGA_DEFAULTS: dict[str, float] = {"rtb": 5.0, "eq9": 3.5, "none": 3.5}
 omega: the value of `sweeps.calibrate`'s search at which CT with the +10 % model gives about the
 paper's 0.98 deg average RMS on one slow cycle (brax plant; table in docs/paper_notes.md)."""
 
+SAMPLES = ("observed", "desired")
+"""Readings of the learning sample's acceleration, `Settings.sample` (docs/experiment.md §5):
+``observed`` trains at (q, qd, qdd_obs) -> u, the plant's inverse dynamics; ``desired`` at
+(q, qd, qdd_d) -> u, the prediction's own query (the paper's eq. 2 read literally,
+feedback-error learning)."""
+
+SAMPLE_CAPTIONS = {"observed": "learning sample (q, qd, qdd_obs) -> u (observed)",
+                   "desired": "learning sample (q, qd, qdd_d) -> u (desired)"}
+"""How a table's caption names the reading of `SAMPLES` (`sweeps.paper`)."""
+
 LEARNER_DTYPES = ("float64", "float32")
 """Float dtypes of the learner (`Settings.dtype`); the dynamics, plant and controller stay float64."""
 
@@ -86,6 +96,9 @@ class Settings:
       dtype: float dtype of the learner's state and hyperparameters (`LEARNER_DTYPES`). Its
         inputs and outputs are cast at the learner's boundary; the prior's Taylor models come
         from the float64 model and are stored in this dtype.
+      sample: the acceleration of the learning sample (`SAMPLES`, docs/experiment.md §5):
+        ``observed`` (the default) trains at (q, qd, qdd_obs) -> u, ``desired`` at the
+        prediction's query (q, qd, qdd_d) -> u; the closed loop's `LoopConfig.sample`.
     """
 
     omega: float | None = None
@@ -98,6 +111,7 @@ class Settings:
     model_scale: float = 1.1
     dtype: str = "float64"
     friction: str = "rtb"
+    sample: str = "observed"
 
     def __post_init__(self):
         """Types and ranges of every field, without JAX (`check` adds the LWPR ranges); an
@@ -110,6 +124,8 @@ class Settings:
         if not isinstance(self.friction, str) or self.friction not in FRICTION_READINGS:
             raise InputError(f"friction must be one of {FRICTION_READINGS}, got "
                              f"{_shown(self.friction)}")
+        if not isinstance(self.sample, str) or self.sample not in SAMPLES:
+            raise InputError(f"sample must be one of {SAMPLES}, got {_shown(self.sample)}")
         if self.omega is None:
             object.__setattr__(self, "omega", OMEGA_DEFAULTS[self.friction])
         for name in ("omega", "zeta", "kappa", "model_scale"):

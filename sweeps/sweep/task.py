@@ -4,8 +4,9 @@
   `sweeps.protocol`), the slow asterisk for ``n_slow`` cycles then the fast one for ``n_fast``
   cycles, learning throughout (or one stage alone, from a fresh learner). Error: RMS joint error
   per cycle (deg).
-- ``stream``: the learner alone on a recorded stream, the samples ((q, qd, qdd_obs), u) of a CT
-  run of the same protocol: per sample an a-priori prediction (creating prior RFs, paper Fig. 1)
+- ``stream``: the learner alone on a recorded stream, the learning samples (x, u) of a CT run of
+  the same protocol, x = (q, qd, qdd_obs) or, under ``Settings.sample == "desired"``,
+  (q, qd, qdd_d) (`sweeps.closed_loop.sample_input`): per sample an a-priori prediction (creating prior RFs, paper Fig. 1)
   then an update. Error: nMSE of the a-priori torque prediction per cycle (the squared error's
   mean over the cycle divided by the variance of the stage's torques, per joint).
 """
@@ -23,8 +24,14 @@ import numpy as np
 
 import jlwpr
 from dynamics.priors import make_prior
-from sweeps.closed_loop import LoopConfig, LoopParams, LoopState, Reference, make_closed_loop
-from sweeps.control import learner_input
+from sweeps.closed_loop import (
+    LoopConfig,
+    LoopParams,
+    LoopState,
+    Reference,
+    make_closed_loop,
+    sample_input,
+)
 from sweeps.experiment import STAGES, Experiment
 from sweeps.protocol import DIVERGE_DEG, PROTOCOLS
 from sweeps.settings import init_lwpr
@@ -113,16 +120,20 @@ class Stream(NamedTuple):
 
 
 def record_stream(exp: Experiment, task: Task) -> Stream:
-    """The samples ((q, qd, qdd_obs), u) of a CT run of the task's stages (one plant run)."""
+    """The learning samples (x, u) of a CT run of the task's stages (one plant run), x of the
+    settings' reading (``exp.settings.sample``, `sweeps.closed_loop.sample_input`)."""
     refs = stage_refs(exp, task)
-    loop = make_closed_loop(exp.robot, LoopConfig(controller="ct", plant=task.plant))
+    sample = exp.settings.sample
+    loop = make_closed_loop(exp.robot, LoopConfig(controller="ct", plant=task.plant,
+                                                  sample=sample))
     st = loop.init(refs[task.stages[0]].q[0], jnp.zeros(exp.robot.n), None)
     xs, ys = {}, {}
     for s in task.stages:
         n = task.cycles(s)
         ref = Reference(*(jnp.tile(a, (n, 1)) for a in refs[s]))
         st, log = loop.run(exp.model, exp.loop_params(), st, ref)
-        x = jax.vmap(learner_input)(log.q, log.qd, log.qdd)
+        x = jax.vmap(lambda q, qd, a, d: sample_input(sample, q, qd, a, d))(
+            log.q, log.qd, log.qdd, ref.qdd)
         xs[s] = x.reshape(n, -1, x.shape[-1])
         ys[s] = log.u.reshape(n, -1, log.u.shape[-1])
     return Stream(xs, ys)
@@ -171,7 +182,8 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
                  mode: str = "taylor") -> Program:
     """The `Program` of one configuration's learner hyperparameters (a `jlwpr.LWPRParams`,
     kappa among them) for the controller of a prior kind and a mode (the configuration's static
-    axes). Its learner starts as the closed loop's (`sweeps.settings.init_lwpr`: at most
+    axes), learning from samples of the base settings' reading (``exp.settings.sample``, a
+    base setting of the sweep, in its digest). Its learner starts as the closed loop's (`sweeps.settings.init_lwpr`: at most
     ``LOOP_CAPACITY`` slots per output, the search off, the active set in one block) and grows
     to ``settings.capacity``.
 
@@ -186,7 +198,8 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
         cut = {s: [Reference(*(a[i : i + L] for a in refs[s])) for i in range(0, T[s], L)]
                for s in task.stages}
         loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=prior,
-                                                      mode=mode, plant=task.plant))
+                                                      mode=mode, plant=task.plant,
+                                                      sample=exp.settings.sample))
         params = LoopParams(gains=exp.gains)
 
         def init(h: jlwpr.LWPRParams) -> LoopState:

@@ -222,7 +222,8 @@ def _paper_values() -> dict:
 
 CLAIMS = ("full_learns_slow", "full_learns_fast", "gravity_learns_slow", "gravity_learns_fast",
           "gravity_starts_worse_slow", "gravity_starts_worse_fast", "gravity_needs_longer",
-          "full_beats_ct_slow", "full_fast_close_to_slow", "gravity_much_worse_fast")
+          "full_beats_ct_slow", "full_fast_close_to_slow", "gravity_much_worse_fast",
+          "gravity_beats_ct_slow", "full_starts_worse_than_ct")
 
 
 def test_shape_holds_on_the_papers_own_tables():
@@ -234,8 +235,38 @@ def test_shape_holds_on_the_papers_own_tables():
     assert sh["full_beats_ct_slow"]["ours"]["ratio"] == pytest.approx(0.60 / 0.98, abs=1e-3)
     assert sh["gravity_learns_slow"]["paper"]["trained"] == pytest.approx(0.6033, abs=1e-4)
     json.dumps(sh, allow_nan=False)
+    assert sh["gravity_beats_ct_slow"]["paper"]["ratio_printed"] == pytest.approx(0.91 / 0.98)
+    assert sh["full_starts_worse_than_ct"]["paper"]["ratio"] == pytest.approx(1.24 / 0.98)
     lines = report.shape_lines(sh)
     assert len(lines) == len(CLAIMS) and all(x.startswith("holds") for x in lines)
+    assert report.shape_counts(sh) == {"holds": 12, "fails": 0, "better": 0, "n/a": 0}
+    assert report.shape_count_line(sh).startswith("12 claims: 12 hold, 0 fail, 0 better")
+
+
+def test_shape_ct_claims_hold_on_the_printed_row_fail_or_are_better():
+    """The gravity prior after Table 2's slow training "clearly outperforms" CT (the paper's
+    printed 0.91 vs 0.98 is clear enough); the full prior's first slow cycle is above CT's
+    (1.24 vs 0.98): a full prior better than CT there fails as BETTER, not FAILS."""
+    v = _paper_values()
+    v["table2"]["lwpr-gravity"][("slow", "trained")] = 0.91  # as printed
+    assert report.shape(_tables(v))["gravity_beats_ct_slow"]["holds"] is True
+    v["table2"]["lwpr-gravity"][("slow", "trained")] = 0.97  # below CT, not clearly
+    v["table1"]["lwpr-full"][("slow", "initial")] = 0.95  # better than CT from the start
+    sh = report.shape(_tables(v))
+    verdicts = {k: c["verdict"] for k, c in sh.items() if c["verdict"] != "holds"}
+    assert verdicts == {"gravity_beats_ct_slow": "fails", "full_starts_worse_than_ct": "better"}
+    assert sh["full_starts_worse_than_ct"]["holds"] is False
+    lines = dict(zip(sh, report.shape_lines(sh), strict=True))
+    assert lines["gravity_beats_ct_slow"].startswith("FAILS ")
+    assert lines["full_starts_worse_than_ct"].startswith("BETTER")
+    assert "FAILS" not in lines["full_starts_worse_than_ct"]
+    assert report.shape_counts(sh) == {"holds": 10, "fails": 1, "better": 1, "n/a": 0}
+    assert report.shape_count_line(sh).startswith("12 claims: 10 hold, 1 fail, 1 better")
+    v["table1"]["lwpr-full"][("slow", "initial")] = 1.5  # worse than CT: holds again
+    v["table2"]["ct"] = {"slow": 1.2, "fast": 0.9}  # Table 2's CT: 0.97 / 1.2 is clear
+    sh = report.shape(_tables(v))
+    assert sh["full_starts_worse_than_ct"]["verdict"] == "holds"
+    assert sh["gravity_beats_ct_slow"]["verdict"] == "holds"
 
 
 def test_shape_fails_where_our_numbers_disagree():
@@ -248,6 +279,7 @@ def test_shape_fails_where_our_numbers_disagree():
     failed = {k for k, c in sh.items() if not c["holds"]}
     assert failed == {"full_learns_fast", "full_beats_ct_slow", "full_fast_close_to_slow",
                       "gravity_much_worse_fast", "gravity_needs_longer"}
+    assert {c["verdict"] for k, c in sh.items() if k in failed} == {"fails"}
     assert sh["full_beats_ct_slow"]["ours"]["ratio"] == pytest.approx(1.1 / 0.98)
     assert "FAILS" in "\n".join(report.shape_lines(sh))
 
@@ -257,12 +289,13 @@ def test_shape_leaves_out_claims_of_controllers_not_run_and_flags_non_finite():
     only_full = {t: {k: x for k, x in d.items() if k != "lwpr-gravity"} for t, d in v.items()}
     sh = report.shape(_tables(only_full))
     assert set(sh) == {"full_learns_slow", "full_learns_fast", "full_beats_ct_slow",
-                       "full_fast_close_to_slow"}
+                       "full_fast_close_to_slow", "full_starts_worse_than_ct"}
     no_ct = {t: {k: x for k, x in d.items() if k != "ct"} for t, d in only_full.items()}
     assert "full_beats_ct_slow" not in report.shape(_tables(no_ct))
     v["table1"]["lwpr-full"][("fast", "trained")] = float("nan")  # a diverged learner
     sh = report.shape(_tables(v))
     assert sh["full_learns_fast"]["holds"] is None and sh["full_learns_slow"]["holds"] is True
+    assert sh["full_learns_fast"]["verdict"] == "n/a" and report.shape_counts(sh)["n/a"] == 2
     assert report.shape({}) == {}
 
 
