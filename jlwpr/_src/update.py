@@ -353,7 +353,8 @@ def scan_valid(step, state: Any, X: jax.Array, Y: jax.Array, valid: jax.Array):
     return jax.lax.scan(body, state, (X, Y, valid))
 
 
-def fit_chunk_impl(
+@jax.jit
+def fit_chunk(
     state: LWPRState, X: jax.Array, Y: jax.Array, valid: jax.Array
 ) -> tuple[LWPRState, jax.Array]:
     """One ``lax.scan`` of :func:`update` over the rows of (X, Y) marked ``valid``
@@ -361,8 +362,8 @@ def fit_chunk_impl(
     return scan_valid(update_impl, state, X, Y, valid)
 
 
-fit_chunk = jax.jit(fit_chunk_impl)
-_fit_batch_chunk = jax.jit(jax.vmap(fit_chunk_impl, in_axes=(0, None, None, None)))
+#: `fit_chunk` of a batch of models (a leading axis) on a shared stream.
+_fit_batch_chunk = jax.jit(jax.vmap(fit_chunk, in_axes=(0, None, None, None)))
 
 
 @functools.partial(jax.jit, static_argnames=("output",))
