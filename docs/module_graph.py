@@ -41,7 +41,10 @@ def imports(name: str, path: pathlib.Path, known: set[str]) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = here[: len(here) - node.level + 1] if node.level else []
             mod = ".".join(base + ([node.module] if node.module else []))
-            targets = [mod] + [f"{mod}.{a.name}" for a in node.names]
+            # ``from pkg import sub`` imports the module pkg.sub (and runs pkg's __init__,
+            # which is not drawn); ``from mod import name`` imports mod
+            targets = [f"{mod}.{a.name}" if f"{mod}.{a.name}" in known else mod
+                       for a in node.names]
         else:
             continue
         for t in targets:

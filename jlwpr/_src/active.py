@@ -8,66 +8,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import kernels
+from . import kernels, masks
 from . import search as search_lib
 from .params import LWPRConfig, LWPRParams
 from .state import Search
 from .store import RFStore, store_distances
-
-
-def _row_cumsum(m: jax.Array) -> jax.Array:
-    """Inclusive int32 cumsum along the rows of an (O, K) mask or count array, as one flat 1-D
-    cumsum (a batched cumsum is lowered to a slow reduce-window on CPU)."""
-    O, K = m.shape
-    c = jnp.cumsum(m.reshape(-1).astype(jnp.int32)).reshape(O, K)
-    if O == 1:
-        return c
-    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), c[:-1, -1]])
-    return c - start[:, None]
-
-
-def _blocks(a: jax.Array, fill: Any) -> jax.Array:
-    """An (O, K) array as (O, ⌈K/32⌉, 32) blocks of consecutive entries, padded with ``fill``."""
-    O, K = a.shape
-    nb = -(-K // 32)
-    return jnp.pad(a, ((0, 0), (0, nb * 32 - K)), constant_values=fill).reshape(O, nb, 32)
-
-
-def _first_n_counted(mask: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
-    """`first_n` and the number of set entries of each row, (O,) int32."""
-    bits = jnp.uint32(1) << jnp.arange(32, dtype=jnp.uint32)
-    # one word per block of 32 entries: a sum of distinct powers of two is their OR
-    word = jnp.sum(jnp.where(_blocks(mask, False), bits, jnp.uint32(0)), -1, dtype=jnp.uint32)
-    nb = word.shape[1]
-    total = jax.lax.population_count(word).astype(jnp.int32)
-    upto = _row_cumsum(total)  # (O, nb) count up to each block's end
-    t = jnp.arange(1, n + 1, dtype=jnp.int32)
-    blk = jnp.minimum(jnp.sum(upto[:, None, :] < t[None, :, None], -1, dtype=jnp.int32), nb - 1)
-    r = t[None, :] - jnp.take_along_axis(upto - total, blk, 1)  # the r-th set bit of the word
-    w = jnp.take_along_axis(word, blk, 1)
-    pos = jnp.zeros_like(r)
-    for width in (16, 8, 4, 2, 1):  # the bit lies in [pos, pos + 2 width)
-        low = jax.lax.population_count(
-            (w >> pos.astype(jnp.uint32)) & jnp.uint32((1 << width) - 1)).astype(jnp.int32)
-        past = r > low
-        r, pos = jnp.where(past, r - low, r), jnp.where(past, pos + width, pos)
-    count = upto[:, -1]
-    return jnp.where(t[None, :] <= count[:, None], blk * 32 + pos, -1), count
-
-
-def first_n(mask: jax.Array, n: int) -> jax.Array:
-    """The first ``n`` set entries of each row of an (O, K) mask, in order, as (O, n) int32
-    (-1 after the last).
-
-    Without a cumsum or a binary search over K (on CPU both cost more than the distances of
-    all slots), and without a matrix product (a library call, or a scalar loop for integers):
-    each row's blocks of 32 entries are packed into one uint32 word (one pass over the mask),
-    a block's count is the word's popcount, the t-th entry lies in the first block whose
-    running count reaches t, and its bit in the word is found by five popcounts of halving
-    bit ranges. Elementwise work and plain reductions, no library call, so a small loop around
-    it is still compiled as one function.
-    """
-    return _first_n_counted(mask, n)[0]
 
 
 def _first_two_argmax(w: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -81,7 +26,7 @@ def _first_two_argmax(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     32-wide reduction. The padding (-inf, after the last entry) never comes first: it is
     at most every entry, and of equal values the first wins.
     """
-    s = _blocks(w, -jnp.inf)
+    s = masks.blocks(w, -jnp.inf)
     nb = s.shape[1]
     bmax = jnp.max(s, axis=2)  # (O, nb): the only pass over the row
     ab, a32 = jnp.arange(nb, dtype=jnp.int32), jnp.arange(32, dtype=jnp.int32)
@@ -140,11 +85,11 @@ def select_active(
 
     For each row of ``w`` (shape (O, K), K ≥ 2) returns ``size`` entries: the most and the
     second most active slot first, then the other slots with w > ``thresh`` in index order
-    (`first_n`), then -1 (no slot). If more than ``size`` slots exceed ``thresh``, the ones
+    (`masks.first_n`), then -1 (no slot). If more than ``size`` slots exceed ``thresh``, the ones
     with the highest indices are left out (the caller counts this as saturation).
 
     Two passes over the row: the block maxima of `_first_two_argmax` and the words of
-    `first_n`, which lists the first ``size`` slots above ``thresh``; the two most active are
+    `masks.first_n`, which lists the first ``size`` slots above ``thresh``; the two most active are
     dropped from that list afterwards (its first ``size`` - 2 other entries are the first
     ``size`` - 2 slots above ``thresh`` other than those two, wherever the two lie).
 
@@ -158,7 +103,7 @@ def select_active(
       w > thresh.
     """
     i_max, i_sec = _first_two_argmax(w)
-    above, n_above = _first_n_counted(w > thresh, size)
+    above, n_above = masks.first_n_counted(w > thresh, size)
     others = _drop_two(above, i_max, i_sec, size - 2)
     idx = jnp.concatenate([i_max[:, None], i_sec[:, None], others], axis=1)
     return idx, n_above

@@ -34,8 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import active as active_lib
-from . import kernels
+from . import kernels, masks
 from .params import LWPRConfig, LWPRParams
 from .state import BLOCK, Search
 from .store import fields
@@ -104,7 +103,7 @@ def candidates(cfg: LWPRConfig, params: LWPRParams, store, search: Search, x: ja
     # an empty block has lo = +inf and g = +inf: its bound is +inf
     near = jnp.sum(new.g * gap * gap, axis=-1) < threshold_distance(cfg, params)
     exact = jnp.all(jnp.sum(near, axis=1, dtype=jnp.int32) <= P)
-    blk = active_lib.first_n(near, P)
+    blk = masks.first_n(near, P)
     idx = jnp.where(blk[..., None] >= 0, blk[..., None] * BLOCK + jnp.arange(BLOCK), -1)
     idx = idx.reshape(O, P * BLOCK)
     idx = jnp.where(idx < K, idx, -1).astype(jnp.int32)

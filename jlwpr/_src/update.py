@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from . import active as active_lib
-from . import create_prune, grow, kernels, metric, pls
+from . import create_prune, grow, kernels, masks, metric, pls
 from . import search as search_lib
 from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream, within_bound
 from .rf import RFState, finite_leaves, linear_model, make_rf, tree_where
@@ -178,7 +178,7 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
     """
     lay = layout(cfg)
     B, O, n = cfg.active_block, cfg.n_out, read.shape[0]
-    order = active_lib.first_n(upd[None, :], n)[0]
+    order = masks.first_n(upd[None, :], n)[0]
     order = jnp.concatenate([order, jnp.full((-n % B,), -1, jnp.int32)])
     oob = cfg.n_out * cfg.capacity + jnp.arange(B, dtype=jnp.int32)
     zero = jnp.zeros((O,), x.dtype)

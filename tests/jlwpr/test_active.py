@@ -1,4 +1,4 @@
-"""The active set's selection (`active.first_n`, `active.select_active`) against numpy's
+"""The active set's selection (`masks.first_n`, `active.select_active`) against numpy's
 ``flatnonzero`` on masks of every size class: fewer slots than a block, sizes that are not a
 multiple of it, more set entries than asked for and none at all."""
 
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlwpr._src import active
+from jlwpr._src import active, masks
 
 SHAPES = [(1, 1), (1, 5), (3, 32), (2, 33), (6, 512), (7, 2050)]
 
@@ -37,7 +37,7 @@ def test_first_n_equals_flatnonzero(shape, density):
     rng = np.random.default_rng(shape[1])
     mask = rng.uniform(size=shape) < density
     for n in (1, 3, 40):
-        got = np.asarray(active.first_n(jnp.asarray(mask), n))
+        got = np.asarray(masks.first_n(jnp.asarray(mask), n))
         np.testing.assert_array_equal(got, first_n_oracle(mask, n))
 
 
