@@ -1,4 +1,9 @@
-"""Parity of jlwpr with the reference figures of docs/algorithm.md §7 (cross function A/B/C, 1-D case)."""
+"""Parity of jlwpr with the reference figures of docs/algorithm.md §7 (cross function A and C,
+the 1-D case): summary figures over seeds, where no per-sample trace of the reference exists.
+Config B (diagonal metric, no meta) is held to the reference sample by sample instead
+(`tests/jlwpr/test_reference_trace.py`, stream ``cross_diag``)."""
+
+import functools
 
 import jax.numpy as jnp
 import numpy as np
@@ -18,10 +23,16 @@ from tests.jlwpr.datasets import (
 SEEDS = range(5)
 
 
-@pytest.fixture(scope="module", params=["A", "B", "C"])
+@functools.cache
+def _fitted(config: str):
+    """The stacked final states of config ``config`` over `SEEDS` (fitted once per module)."""
+    return fit_seeds(config, SEEDS)
+
+
+@pytest.fixture(scope="module", params=["A", "C"])
 def fitted(request):
     config = request.param
-    return config, fit_seeds(config, SEEDS)
+    return config, _fitted(config)
 
 
 def test_cross_parity(fitted):
@@ -45,11 +56,9 @@ def test_cross_parity(fitted):
     assert np.all(np.asarray(s.rfs.n_reg)[np.asarray(s.rfs.active)] == 2)
 
 
-def test_cross_confidence_coverage(fitted):
+def test_cross_confidence_coverage():
     """Config C: ≥ 95 % of grid points have |error| ≤ conf; median conf ≈ 0.13 (docs/algorithm.md §7)."""
-    config, S = fitted
-    if config != "C":
-        pytest.skip("coverage is a config-C figure")
+    S = _fitted("C")
     G, YT = cross_grid()
     for i in SEEDS:
         p, c, _ = jlwpr.predict(unstack(S, i), G, conf=True)
@@ -58,10 +67,9 @@ def test_cross_confidence_coverage(fitted):
         assert 0.09 <= np.median(c) <= 0.18
 
 
-def test_far_from_data_is_zero_with_huge_conf(fitted):
+def test_far_from_data_is_zero_with_huge_conf():
     """Far from any RF the prediction is exactly 0 with conf = 1e20 (docs/algorithm.md §5.6)."""
-    _, S = fitted
-    s = unstack(S, 0)
+    s = unstack(_fitted("C"), 0)
     p, c, _ = jlwpr.predict(s, jnp.array([50.0, -50.0]), conf=True)
     assert float(p[0]) == 0.0 and float(c[0]) == 1e20
 
