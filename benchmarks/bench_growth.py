@@ -75,7 +75,7 @@ def main(argv=None) -> dict:
     state = jlwpr.init(18, args.outputs, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     if args.no_search:
-        state = jlwpr.resize(state, search_size=0)
+        state = jlwpr.growth.resize(state, search_size=0)
     # the first pass, from the empty model, twice: with its compilations, then compiled
     run = timed(jlwpr.fit, state, Xtr, Ytr, repeat=1)
     (state, _), first, first_compile = run.result, run.first_s, run.compile_s

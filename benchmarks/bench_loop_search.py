@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         lw = init_lwpr(settings, norm_in, norm_out)
         if search:  # the closed loop's learner starts without it (sweeps.settings.init_lwpr);
             # 128 candidates per output is where `jlwpr.init` starts
-            lw = jlwpr.resize(lw, search_size=128)
+            lw = jlwpr.growth.resize(lw, search_size=128)
         start = loop.init(slow.q[0], jnp.zeros(6), lw)
         row = dict(cutoff=cutoff, search=search)
         for run in range(2):  # the first run compiles every size the model grows through

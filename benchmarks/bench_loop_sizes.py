@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     piece = Reference(*(x[:CHUNK] for x in exp.refs["slow"]))
     rows = []
     for K in map(int, a.capacities.split(",")):
-        lw = jlwpr.resize(init_lwpr(exp.settings, exp.norm_in, exp.norm_out), capacity=K)
+        lw = jlwpr.growth.resize(init_lwpr(exp.settings, exp.norm_in, exp.norm_out), capacity=K)
         s0 = loop.init(piece.q[0], jnp.zeros(exp.robot.n), lw)
         run_k, t_compile = compiled(loop.run, exp.model, params, s0, piece)
         run = timed(run_k, exp.model, params, s0, piece, repeat=2)

@@ -8,7 +8,7 @@ Usage::
 
 The CPU is split into ``--cpu-devices`` host devices (default: one per core); the single-model
 figures run on the first, and the six outputs are also fitted split over all of them
-(`jlwpr.fit_parallel`). `fit` runs as a user calls it (eager: the model grows between compiled
+(`jlwpr.parallel.fit_parallel`). `fit` runs as a user calls it (eager: the model grows between compiled
 chunks, the sizes given are ceilings); its figures are those of a second call on the same stream
 (the first call's seconds and the part of them spent compiling are reported apart), and one
 six-output figure is `fit` under `jax.jit` (one scan at the ceilings). ``--default-sizes``
@@ -178,9 +178,9 @@ def bench_puma(
     tp = timed(pf, s6f, Xte_j, repeat=2).steady_s
     out["predict6_per_s_batched"] = len(Xte) / tp
     if jax.device_count() > 1:  # the six outputs split over the host devices, one group each
-        par = timed(jlwpr.fit_parallel, s6, Xj, Yj, repeat=1)
+        par = timed(jlwpr.parallel.fit_parallel, s6, Xj, Yj, repeat=1)
         sp, tpar = par.result[0], par.steady_s
-        out["fit6_parallel_devices"] = jlwpr.groups_for(6, jax.device_count())
+        out["fit6_parallel_devices"] = jlwpr.parallel.groups_for(6, jax.device_count())
         out["fit6_parallel_first_s"] = par.first_s
         out["fit6_parallel_compile_s"] = par.compile_s
         out["fit6_parallel_samples_per_s"] = n_train / tpar

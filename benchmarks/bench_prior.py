@@ -55,7 +55,7 @@ def bench_creation(model, norm):
 def nmse(learner, state, X, Y):
     run = jax.jit(lambda s, xs: jax.lax.scan(lambda c, x: learner.predict(c, x), s, xs)[1])
     # a traced prediction that creates RFs cannot grow the model: it runs at the ceilings
-    return np.mean((np.asarray(run(jlwpr.at_limits(state), X).mean) - Y) ** 2, 0) / Y.var(0)
+    return np.mean((np.asarray(run(jlwpr.growth.at_limits(state), X).mean) - Y) ** 2, 0) / Y.var(0)
 
 
 def bench_learning(robot, model, n, checkpoints, norm):

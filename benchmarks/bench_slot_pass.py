@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     except InputError as e:
         ap.error(str(e))
     # the active set in one vectorised block, as under vmap (a traced `fit`, docs/growth.md)
-    state = jlwpr.resize(init_lwpr(settings, np.ones(18), np.ones(6)), capacity=capacity,
+    state = jlwpr.growth.resize(init_lwpr(settings, np.ones(18), np.ones(6)), capacity=capacity,
                          active_block=0)
     cfg = state.config
     K, N = cfg.capacity, cfg.n_in

@@ -96,10 +96,10 @@ class StageResult(NamedTuple):
 
 def _run_chunk(loop: ClosedLoop, model, params: LoopParams, state: LoopState, ref: Reference):
     """One jitted chunk of the loop; an LWPR learner grows between chunks, and a chunk that
-    needed more room than its learner had is run again from its start (`jlwpr.run_growing`)."""
+    needed more room than its learner had is run again from its start (`jlwpr.growth.run_growing`)."""
     if state.lwpr is None:
         return loop.run(model, params, state, ref)
-    return jlwpr.run_growing(
+    return jlwpr.growth.run_growing(
         lambda s: loop.run(model, params, s, ref), state,
         get=lambda s: s.lwpr, put=lambda s, lw: s._replace(lwpr=lw),
     )

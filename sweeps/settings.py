@@ -344,7 +344,7 @@ def init_lwpr(
     It is allocated at the settings' active set and PLS depth and at most ``LOOP_CAPACITY``
     slots per output; `sweeps.protocol.run_stage` (and a sweep, `sweeps.sweep.run_batch`)
     grows the capacity between chunks up to ``settings.capacity``. A run that cannot grow (one
-    traced program) allocates the limits first (`jlwpr.at_limits`). The active-set search is
+    traced program) allocates the limits first (`jlwpr.growth.at_limits`). The active-set search is
     off: at the stops of the slow asterisk the RFs of many strokes meet, most of the index's
     blocks pass, `jlwpr` would switch it off after a few chunks at the price of more
     compilations of the loop, and with the prediction's cutoff 0 (every slot read) it saves
@@ -365,6 +365,6 @@ def init_lwpr(
         linear_cache=True,  # the closed loop predicts over all RFs at every step (cutoff 0)
         params=params,
     )
-    c = jlwpr.at_limits(lw).config
-    return jlwpr.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, LOOP_CAPACITY)),
+    c = jlwpr.growth.at_limits(lw).config
+    return jlwpr.growth.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, LOOP_CAPACITY)),
                         max_reg=c.max_reg, active_size=c.active_size, search_size=0)

@@ -157,14 +157,14 @@ def check_traced(state: LWPRState, caller: str, *, allocates: bool = False) -> N
             f"eagerly, so the traced run would refuse RFs the eager one keeps). Either {eager}, "
             "or give it a ceiling, init(..., capacity=N), "
             + ("which a traced fit allocates" if allocates
-               else "and allocate it before tracing: state = jlwpr.at_limits(state)"))
+               else "and allocate it before tracing: state = jlwpr.growth.at_limits(state)"))
     if not allocates and not at_ceilings(cfg):
         K, R, A = _ceilings(cfg)
         raise ValueError(
             f"{caller} inside jit/vmap/scan: a traced model cannot grow, and this one is below "
             f"its ceilings (capacity {cfg.capacity} of {K}, max_reg {cfg.max_reg} of {R}, "
             f"active_size {cfg.top_k} of {A}). Allocate them before tracing, "
-            f"state = jlwpr.at_limits(state), or {eager}")
+            f"state = jlwpr.growth.at_limits(state), or {eager}")
 
 
 def _host(a: Any) -> np.ndarray:

@@ -34,7 +34,7 @@ class Learner(NamedTuple):
       ``"taylor"`` mode a query far from every RF creates one (paper eq. 8).
 
     Called eagerly the functions grow the model when it needs room; inside ``jit``/``vmap``
-    the model keeps its sizes (`jlwpr.at_limits` allocates its ceilings first).
+    the model keeps its sizes (`jlwpr.growth.at_limits` allocates its ceilings first).
     """
 
     init: Callable[..., LWPRState]

@@ -52,7 +52,7 @@ class LWPRConfig:
         batch's largest count and selects the store at every trip, so set 0 there).
 
     ``capacity``, ``max_reg`` and ``active_size`` are the allocated shapes; the three limits
-    are the ceilings they may grow to between compiled chunks (`jlwpr.resize`,
+    are the ceilings they may grow to between compiled chunks (`jlwpr.growth.resize`,
     ``docs/growth.md``). An RF refused, an active set saturated or a PLS direction withheld
     below its limit is a signal to grow; at the limit it is counted (``n_refused``,
     ``n_saturated``, ``n_capped``).

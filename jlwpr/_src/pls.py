@@ -130,7 +130,7 @@ def check_add_projection(
     Returns:
       (rf', capped): ``capped`` is True where the condition holds but the arrays are full
       (R = ``cfg.max_reg``): below ``cfg.max_directions`` the signal to grow them
-      (`jlwpr.resize`), at that limit a direction withheld.
+      (`jlwpr.growth.resize`), at that limit a direction withheld.
     """
     N, R = cfg.n_in, cfg.max_reg
     if N < 2:

@@ -161,7 +161,7 @@ def with_prior(
       jacobian: ``"jacfwd"`` (default) or ``"jacrev"`` for the Taylor slope.
       fixed_sizes: inside ``jit``/``vmap``/``scan``, run at the state's sizes and count what
         does not fit (``n_refused``, ``n_saturated``, ``n_capped``), for a caller that grows
-        the model between its traced chunks itself (`jlwpr.run_growing`, as the closed loop
+        the model between its traced chunks itself (`jlwpr.growth.run_growing`, as the closed loop
         does). By default a traced ``update``, ``fit`` or creating ``predict`` needs the
         model at its ceilings and refuses one below them, as `jlwpr.update` does
         (`grow.check_traced`): it could not grow as the eager call does.

@@ -195,7 +195,7 @@ def init(
 
 def _check_store_fits(limits: LWPRConfig, itemsize: int) -> None:
     """Refuse a capacity ceiling whose store could not be allocated: beyond the int32 slot
-    indices, or larger than this machine's memory at the ceilings (`jlwpr.at_limits`, which a
+    indices, or larger than this machine's memory at the ceilings (`jlwpr.growth.at_limits`, which a
     traced run allocates)."""
     K = limits.capacity_limit
     if K is None:

@@ -263,7 +263,7 @@ def update(state: LWPRState, x: jax.Array, y: jax.Array) -> tuple[LWPRState, jax
     is skipped and counted in ``n_skipped``; the state is otherwise unchanged. Called eagerly,
     the model grows when the update needs it (``docs/growth.md``). Inside ``jit``, ``vmap`` or
     ``scan`` it cannot grow, so it runs only on a model at its ceilings (a capacity given to
-    `init`, allocated by `jlwpr.at_limits`), where it gives the eager result; a model below
+    `init`, allocated by `jlwpr.growth.at_limits`), where it gives the eager result; a model below
     them is refused while tracing (`grow.check_traced`).
 
     Args:

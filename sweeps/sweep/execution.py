@@ -5,7 +5,7 @@ runs in batches of a fixed size (the last one padded). A batch runs the pieces o
 `Program` in turn, each one call of ``jit(vmap(program.run))`` whose configuration axis is
 split over all `jax.devices()` by a 1-D mesh (`NamedSharding`), so one command uses every
 device of a machine (and of all processes after `jax.distributed`). Between the pieces the
-learners of the batch grow together (`jlwpr.run_growing`), so a batch pays for the RFs its
+learners of the batch grow together (`jlwpr.growth.run_growing`), so a batch pays for the RFs its
 learners hold, not for their ceiling; each store size compiles once per controller.
 """
 
@@ -97,7 +97,7 @@ def run_batch(b: Batched, task: Task, h: LWPRParams, progress: Any = None) -> Me
 
     The pieces run in turn on every configuration at once; before each, and again where a
     piece overflowed, the learners of all configurations grow together, to the largest need
-    (`jlwpr.run_growing`): the same results as learners allocated at their ceilings, at the
+    (`jlwpr.growth.run_growing`): the same results as learners allocated at their ceilings, at the
     cost of the sizes they use. A piece starts at least at the capacity the previous batch ran
     it at (``b.plan``). ``progress`` (a tqdm bar) names the stage and cycle.
     """
@@ -122,8 +122,8 @@ def run_batch(b: Batched, task: Task, h: LWPRParams, progress: Any = None) -> Me
                 piece, key = _place(piece, b.replicated), (s, c, k)
                 lw = p.get(carry)
                 if b.plan.get(key, 0) > lw.config.capacity:
-                    carry = put(carry, jlwpr.resize(lw, capacity=b.plan[key]))
-                carry, e = jlwpr.run_growing(lambda cr, x=piece: b.run(cr, x), carry, p.get, put)
+                    carry = put(carry, jlwpr.growth.resize(lw, capacity=b.plan[key]))
+                carry, e = jlwpr.growth.run_growing(lambda cr, x=piece: b.run(cr, x), carry, p.get, put)
                 b.plan[key] = p.get(carry).config.capacity
                 total = total + np.asarray(e)
             cycles.append(p.error(s, total))

@@ -175,7 +175,7 @@ def _cut(T: dict[str, int]) -> int:
 def _batched_learner(settings, h: jlwpr.LWPRParams) -> jlwpr.LWPRState:
     """The closed loop's learner (`init_lwpr`) with its whole active set updated at once: a
     loop over its blocks would select the batch's store at every trip under ``vmap``."""
-    return jlwpr.resize(init_lwpr(settings, params=h), active_block=0)
+    return jlwpr.growth.resize(init_lwpr(settings, params=h), active_block=0)
 
 
 def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,

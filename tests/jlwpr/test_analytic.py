@@ -245,7 +245,7 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
     c = rng.uniform(-1, 1, n_in)
     b = 0.37
     g = rng.standard_normal(n_in)
-    s = jlwpr.add_rf(s, c, b, g, output=1)
+    s = jlwpr.model.add_rf(s, c, b, g, output=1)
     assert np.asarray(jlwpr.num_rfs(s)).tolist() == [0, 1]
     assert bool(s.rfs.trustworthy[1, 0])
     for x in c + rng.uniform(-0.5, 0.5, (5, n_in)):
@@ -254,7 +254,7 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
         np.testing.assert_allclose(np.asarray(J[1]), g, rtol=0, atol=1e-9)
         assert float(yp[0]) == 0.0
     # a zero slope gives the reference's default direction e1 with beta1 = 0
-    s0 = jlwpr.add_rf(s, c, b, np.zeros(n_in), output=0)
+    s0 = jlwpr.model.add_rf(s, c, b, np.zeros(n_in), output=0)
     yp, J = jlwpr.predict_jacobian(s0, c + 0.1)
     np.testing.assert_allclose(float(yp[0]), b, atol=1e-12)
     np.testing.assert_allclose(np.asarray(J[0]), 0.0, atol=1e-12)
@@ -266,7 +266,7 @@ def test_seeded_rf_keeps_its_model_under_consistent_data():
     rng = np.random.default_rng(7)
     c, b, g = np.array([0.2, -0.1]), 0.5, np.array([1.0, -2.0])
     s = jlwpr.init(2, 1, capacity=8, init_D=1e-4, w_gen=1e-6, kappa=10.0, dtype=F64)
-    s = jlwpr.add_rf(s, c, b, g)
+    s = jlwpr.model.add_rf(s, c, b, g)
     X = c + rng.uniform(-0.3, 0.3, (500, 2))
     s, yp = jlwpr.fit(s, X, b + (X - c) @ g)
     assert int(jlwpr.num_rfs(s)[0]) == 1

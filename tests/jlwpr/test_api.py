@@ -95,7 +95,7 @@ def _same_sizes(a, b):
     caches (derived): leaves comparable."""
     sizes = {k: max(getattr(a.config, k), getattr(b.config, k))
              for k in ("capacity", "max_reg", "active_size")}
-    return (jlwpr.resize(s, **sizes)._replace(search=None) for s in (a, b))
+    return (jlwpr.growth.resize(s, **sizes)._replace(search=None) for s in (a, b))
 
 
 def test_update_equals_fit(stream):
@@ -174,7 +174,7 @@ def test_capacity_overflow_refuses_and_keeps_rfs(stream):
     assert int(jlwpr.num_rfs(s2)[0]) == 6 and int(s2.n_refused[0]) > int(s1.n_refused[0])
     np.testing.assert_array_equal(s2.rfs.c, s1.rfs.c)  # centres are never overwritten
     assert np.all(np.isfinite(np.asarray(jlwpr.predict(s2, cross_grid()[0]).mean)))
-    full = jlwpr.add_rf(s2, jnp.zeros(2), 1.0)
+    full = jlwpr.model.add_rf(s2, jnp.zeros(2), 1.0)
     assert int(full.n_refused[0]) == int(s2.n_refused[0]) + 1
 
 
@@ -277,7 +277,7 @@ def test_short_streams_share_a_compiled_chunk(stream):
     capacity 44 is this test's alone, allocated at its limits so that no size grows in
     between)."""
     X, Y = stream
-    s = jlwpr.at_limits(jlwpr.init(2, 1, capacity=44, **CONFIGS["B"]))
+    s = jlwpr.growth.at_limits(jlwpr.init(2, 1, capacity=44, **CONFIGS["B"]))
     out = {}
     first, second = _traces_of(lambda: out.update(a=jlwpr.fit(s, X[:70], Y[:70])),
                                lambda: out.update(b=jlwpr.fit(out["a"][0], X[70:190], Y[70:190])))
@@ -332,8 +332,8 @@ def test_pruning(rule):
     assert int(s.n_pruned[0]) > 0 and int(jlwpr.num_rfs(s)[0]) > 0
     # two RFs at the same centre: the rule decides which one goes
     t = jlwpr.init(1, 1, capacity=4, w_prune=0.5, init_D=4.0, prune=rule)
-    t = jlwpr.add_rf(t, jnp.zeros(1), 0.0)
-    t = jlwpr.add_rf(t, jnp.zeros(1), 0.0)
+    t = jlwpr.model.add_rf(t, jnp.zeros(1), 0.0)
+    t = jlwpr.model.add_rf(t, jnp.zeros(1), 0.0)
     t = t.with_rfs(t.rfs._replace(D=t.rfs.D.at[0, 1].set(9.0), M=t.rfs.M.at[0, 1].set(3.0)))
     t, _ = jlwpr.update(t, jnp.zeros(1), jnp.zeros(1))
     kept = np.asarray(t.rfs.D[0, :2, 0])[np.asarray(t.rfs.active[0, :2])]
@@ -385,3 +385,17 @@ def test_sparse_prediction_equals_dense(stream, active_size):
         pd, cd, _ = jlwpr.predict(s, G, cutoff=cut, conf=True, dense=True)
         np.testing.assert_allclose(np.asarray(p), np.asarray(pd), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.asarray(c), np.asarray(cd), rtol=1e-9, atol=1e-12)
+
+
+def test_the_public_namespace_is_small_and_the_machinery_in_submodules():
+    """Fifteen names at the top (issue 36: was 33) and four submodules for the machinery; every
+    name a submodule lists exists there, and no machinery name leaks back to the top."""
+    api = {"lwpr", "with_prior", "Learner", "init", "update", "fit", "predict",
+           "predict_jacobian", "Prediction", "LWPRState", "LWPRParams", "make_params",
+           "num_rfs", "save", "load"}
+    subs = {"growth", "parallel", "metric_rules", "model"}
+    assert set(jlwpr.__all__) == api | subs
+    for name in subs:
+        mod = getattr(jlwpr, name)
+        assert mod.__all__ and all(hasattr(mod, k) for k in mod.__all__)
+        assert not set(mod.__all__) & set(dir(jlwpr)), name

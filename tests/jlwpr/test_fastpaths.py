@@ -141,7 +141,7 @@ def test_slot_sums_equal_numpy(capacity):
     rng = np.random.default_rng(capacity)
     st = jlwpr.init(4, 3, capacity=capacity, active_size=2, max_reg=2, dtype=dtype,
                     linear_cache=True)
-    st = jlwpr.resize(st, capacity=capacity)  # the store at its ceiling (init starts smaller)
+    st = jlwpr.growth.resize(st, capacity=capacity)  # the store at its ceiling (init starts smaller)
     K, rfs = st.config.capacity, st.rfs
     active = rng.uniform(size=rfs.active.shape) < 0.7
     active[1] = False  # an output without RFs: q_min = inf and both sums 0

@@ -81,16 +81,16 @@ def taylor_update(prior):
 # (fault, action on the trained model, the counters that rise and by how much); everything else
 # in the state must stay bit-identical.
 COUNTED = [
-    ("add_rf value NaN", lambda s: jlwpr.add_rf(s, FAR, jnp.nan), dict(n_rejected=[1, 0])),
-    ("add_rf value inf", lambda s: jlwpr.add_rf(s, FAR, jnp.inf, output=1),
+    ("add_rf value NaN", lambda s: jlwpr.model.add_rf(s, FAR, jnp.nan), dict(n_rejected=[1, 0])),
+    ("add_rf value inf", lambda s: jlwpr.model.add_rf(s, FAR, jnp.inf, output=1),
      dict(n_rejected=[0, 1])),
-    ("add_rf slope NaN", lambda s: jlwpr.add_rf(s, FAR, 1.0, jnp.array([0.0, jnp.nan])),
+    ("add_rf slope NaN", lambda s: jlwpr.model.add_rf(s, FAR, 1.0, jnp.array([0.0, jnp.nan])),
      dict(n_rejected=[1, 0])),
-    ("add_rf slope inf", lambda s: jlwpr.add_rf(s, FAR, 1.0, jnp.array([jnp.inf, 0.0])),
+    ("add_rf slope inf", lambda s: jlwpr.model.add_rf(s, FAR, 1.0, jnp.array([jnp.inf, 0.0])),
      dict(n_rejected=[1, 0])),
-    ("add_rf x NaN", lambda s: jlwpr.add_rf(s, jnp.array([jnp.nan, 0.0]), 1.0),
+    ("add_rf x NaN", lambda s: jlwpr.model.add_rf(s, jnp.array([jnp.nan, 0.0]), 1.0),
      dict(n_rejected=[1, 0])),
-    ("add_rf x inf", lambda s: jlwpr.add_rf(s, jnp.array([0.0, -jnp.inf]), 1.0, jnp.ones(2)),
+    ("add_rf x inf", lambda s: jlwpr.model.add_rf(s, jnp.array([0.0, -jnp.inf]), 1.0, jnp.ones(2)),
      dict(n_rejected=[1, 0])),
     ("taylor predict, prior inf", taylor_predict(inf_at_far), dict(n_rejected=[1, 1])),
     ("taylor predict, Jacobian inf", taylor_predict(kink_at_far), dict(n_rejected=[1, 1])),
@@ -376,7 +376,7 @@ REJECTED = [
     ("prior predict complex x", lambda _: _prior_x("predict"), "x must be real"),
     ("prior update complex y", lambda _: _prior_x("update"), "y must be real"),
     ("prior fit complex X", lambda _: _prior_x("fit"), "X must be real"),
-    ("fit_parallel complex Y", lambda _: jlwpr.fit_parallel(
+    ("fit_parallel complex Y", lambda _: jlwpr.parallel.fit_parallel(
         jlwpr.init(1, 2), jnp.zeros((3, 1)), jnp.ones((3, 2)) * 1j), "Y must be real"),
     ("perturb list scale", lambda _: dynamics.perturb(dynamics.puma560(), scale=[1.1, 1.2]),
      "scale must be one number"),
@@ -575,7 +575,7 @@ def test_fit_parallel_skips_a_non_finite_sample_everywhere_like_fit():
         "X, Y = stream(n=120)\n"
         "Y = Y.at[5, 3].set(np.nan).at[9, 0].set(np.inf); X = X.at[20, 1].set(np.nan)\n"
         "res = {}\n"
-        "for name, f in (('par', jlwpr.fit_parallel), ('fit', jlwpr.fit)):\n"
+        "for name, f in (('par', jlwpr.parallel.fit_parallel), ('fit', jlwpr.fit)):\n"
         "    s, Yp = f(model(), X, Y)\n"
         "    res[name] = {k: np.asarray(v).tolist() for k, v in\n"
         "                 [('Yp', Yp), ('q', jlwpr.predict(s, X[::7]).mean), ('rfs', jlwpr.num_rfs(s))]\n"

@@ -16,7 +16,7 @@ SIZES = ("capacity", "max_reg", "active_size")
 
 def _same_sizes(a, b):
     sizes = {k: max(getattr(a.config, k), getattr(b.config, k)) for k in SIZES}
-    return jlwpr.resize(a, **sizes), jlwpr.resize(b, **sizes)
+    return jlwpr.growth.resize(a, **sizes), jlwpr.growth.resize(b, **sizes)
 
 
 def _assert_states_equal(a, b, tol=1e-12):
@@ -42,7 +42,7 @@ def test_growing_run_equals_run_at_limits(stream4):
     s0 = jlwpr.init(4, 1, capacity=256, init_D=2.0, w_gen=0.2)
     assert (s0.config.capacity, s0.config.max_reg, s0.config.active_size) == (64, 2, 8)
     grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
-    big, yp_big = jlwpr.fit(jlwpr.at_limits(s0), X, Y, chunk=1000)
+    big, yp_big = jlwpr.fit(jlwpr.growth.at_limits(s0), X, Y, chunk=1000)
     cfg = grown.config
     assert big.config.capacity == 256 and big.config.max_reg == 4
     assert cfg.capacity > 64 and cfg.max_reg > 2 and cfg.active_size > 8  # it did grow
@@ -60,7 +60,7 @@ def test_hard_limits_are_counted_as_at_limits(stream4):
     X, Y = stream4
     s0 = jlwpr.init(4, 1, capacity=24, max_reg=2, active_size=4, init_D=2.0, w_gen=0.2)
     grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
-    big, yp_big = jlwpr.fit(jlwpr.at_limits(s0), X, Y, chunk=1000)
+    big, yp_big = jlwpr.fit(jlwpr.growth.at_limits(s0), X, Y, chunk=1000)
     assert grown.config.capacity == 24 and int(jlwpr.num_rfs(grown)[0]) == 24
     assert int(grown.n_refused[0]) > 0 and int(grown.n_saturated[0]) > 0
     np.testing.assert_array_equal(grown.n_refused, big.n_refused)
@@ -101,7 +101,7 @@ def at_its_sizes(s, X, Y):
     """One compiled chunk at the model's capacity (its PLS depth and active set at their
     ceilings), counting the refused RFs: the chunk that `run_growing` reruns with room."""
     Y = jnp.asarray(Y).reshape(len(X), -1)
-    return fit_chunk(jlwpr.at_limits(s), jnp.asarray(X), Y, jnp.ones(len(X), bool))
+    return fit_chunk(jlwpr.growth.at_limits(s), jnp.asarray(X), Y, jnp.ones(len(X), bool))
 
 
 def test_a_burst_of_rfs_grows_in_one_rerun():
@@ -120,7 +120,7 @@ def test_a_burst_of_rfs_grows_in_one_rerun():
         return fit(s, X, Y)
 
     grown, _ = run_growing(chunk, s0)
-    big, _ = fit(jlwpr.resize(s0, capacity=4096), X, Y)
+    big, _ = fit(jlwpr.growth.resize(s0, capacity=4096), X, Y)
     n = int(jlwpr.num_rfs(big)[0])
     assert n > 4 * 64 and int(big.n_refused[0]) == 0  # the burst: several doublings' worth
     assert len(tried) == 2 and tried[0] == 64 and n <= tried[1]
@@ -162,7 +162,7 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     X, Y = cross_data("B", 2)
     X, Y = X[:2000], Y[:2000]
     s, _ = jlwpr.fit(jlwpr.init(2, 1, **CONFIGS["B"]), X, Y)
-    r = jlwpr.resize(s, capacity=2 * s.config.capacity, max_reg=2, active_size=32)
+    r = jlwpr.growth.resize(s, capacity=2 * s.config.capacity, max_reg=2, active_size=32)
     G = jnp.asarray(X[:50])
     np.testing.assert_allclose(
         np.asarray(jlwpr.predict(r, G, conf=True).conf),
@@ -171,19 +171,19 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     )
     np.testing.assert_array_equal(jlwpr.num_rfs(r), jlwpr.num_rfs(s))
     with pytest.raises(ValueError, match="grow"):
-        jlwpr.resize(s, capacity=s.config.capacity // 2)
+        jlwpr.growth.resize(s, capacity=s.config.capacity // 2)
     limited = jlwpr.init(2, 1, capacity=100)
     with pytest.raises(ValueError, match="up to 100"):
-        jlwpr.resize(limited, capacity=128)
+        jlwpr.growth.resize(limited, capacity=128)
     for bad in (1, -2, 2.0, True):
         with pytest.raises(ValueError, match="active_block"):
-            jlwpr.resize(s, active_block=bad)
+            jlwpr.growth.resize(s, active_block=bad)
     with pytest.raises(ValueError, match="active_block"):
         jlwpr.init(2, 1, active_block=1)
 
 
 def _without_search(state):
-    return jlwpr.resize(state, search_size=0)
+    return jlwpr.growth.resize(state, search_size=0)
 
 
 @pytest.mark.parametrize("case", ["cross", "puma"])
@@ -204,7 +204,7 @@ def test_candidate_search_equals_the_pass_over_all_slots(case, stream4):
         X, Y = X, Y[:, :2]
         s0 = jlwpr.init(18, 2, init_D=25.0, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
                         norm_out=Y.std(0))
-    s0 = jlwpr.resize(s0, capacity=256)  # more slots than candidates: the search is used
+    s0 = jlwpr.growth.resize(s0, capacity=256)  # more slots than candidates: the search is used
     assert s0.config.uses_search
     a, ya = jlwpr.fit(s0, X, Y, chunk=500)
     b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
@@ -227,7 +227,7 @@ def test_prior_learner_search_equals_the_pass_over_all_slots():
     base = jlwpr.lwpr(18, 6, init_D=25.0, w_gen=0.2, kappa=10.0, norm_in=X.std(0),
                       linear_cache=True)
     learner = jlwpr.with_prior(base, prior)
-    s0 = jlwpr.resize(learner.init(), capacity=256)
+    s0 = jlwpr.growth.resize(learner.init(), capacity=256)
     a, ya = learner.fit(s0, X, Y, chunk=500)
     b, yb = learner.fit(_without_search(s0), X, Y, chunk=500)
     assert a.config.uses_search and int(a.search.n_full) < len(X) // 2
@@ -260,7 +260,7 @@ def _box_test_model(case):
         order = np.argsort(np.arctan2(X[:, 1], X[:, 0]))
         X, Y = X[order][:4000], Y[order][:4000]
         s0 = jlwpr.init(2, 1, **{**CONFIGS["A"], "init_D": 800.0})
-    s0 = jlwpr.resize(s0, capacity=512, search_size=64)
+    s0 = jlwpr.growth.resize(s0, capacity=512, search_size=64)
     a, _ = jlwpr.fit(s0, X, Y, chunk=500)
     rng = np.random.default_rng(0)
     queries = np.concatenate([X[::37], X[::61] + 0.3 * X.std(0) * rng.standard_normal(X[::61].shape)])
@@ -318,7 +318,7 @@ def test_search_switches_itself_off_without_locality():
     hold: the search is switched off, and the result is that of the pass over all slots."""
     X, Y = cross_data("B", 4)
     X, Y = X[:2000], Y[:2000]
-    s0 = jlwpr.resize(jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0}), capacity=256)
+    s0 = jlwpr.growth.resize(jlwpr.init(2, 1, **{**CONFIGS["B"], "init_D": 400.0}), capacity=256)
     a, ya = jlwpr.fit(s0, X, Y, chunk=500)
     b, yb = jlwpr.fit(_without_search(s0), X, Y, chunk=500)
     assert not a.config.uses_search
@@ -339,9 +339,9 @@ def test_active_set_in_blocks_equals_one_vectorised_update(block):
     Y = Y[:, :3]
     s0 = jlwpr.init(18, 3, init_D=0.25, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0),
                     norm_out=Y.std(0))
-    s0 = jlwpr.resize(s0, capacity=256, active_size=32, search_size=0)
-    a, ya = jlwpr.fit(jlwpr.resize(s0, active_block=block), X, Y, chunk=500)
-    b, yb = jlwpr.fit(jlwpr.resize(s0, active_block=0), X, Y, chunk=500)
+    s0 = jlwpr.growth.resize(s0, capacity=256, active_size=32, search_size=0)
+    a, ya = jlwpr.fit(jlwpr.growth.resize(s0, active_block=block), X, Y, chunk=500)
+    b, yb = jlwpr.fit(jlwpr.growth.resize(s0, active_block=0), X, Y, chunk=500)
     assert (a.config.active_block, b.config.active_block) == (block, 0)
     np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-10, atol=1e-10)

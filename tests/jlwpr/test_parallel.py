@@ -1,4 +1,4 @@
-"""Outputs split into groups (`jlwpr.split_outputs`, `merge_outputs`, `fit_parallel`).
+"""Outputs split into groups (`jlwpr.parallel.split_outputs`, `merge_outputs`, `fit_parallel`).
 
 Oracle: the whole multi-output model fitted by `jlwpr.fit` (each output's RF set is
 independent, so the groups must learn exactly what it learns).
@@ -45,26 +45,26 @@ def test_merge_undoes_split():
     X, Y = stream()
     s, _ = jlwpr.fit(model(), X, Y)
     for g in (1, 2, 4):
-        parts = jlwpr.split_outputs(s, g)
+        parts = jlwpr.parallel.split_outputs(s, g)
         assert parts.config.n_out == 4 // g and parts.store.f.shape[0] == g
-        assert_same(jlwpr.merge_outputs(parts), s)
+        assert_same(jlwpr.parallel.merge_outputs(parts), s)
 
 
 def test_groups_learn_what_the_whole_model_learns():
     X, Y = stream()
     whole, Yp = jlwpr.fit(model(), X, Y)
-    parts = jlwpr.split_outputs(model(), 2)
+    parts = jlwpr.parallel.split_outputs(model(), 2)
     Yg = jnp.moveaxis(Y.reshape(len(Y), 2, 2), 1, 0)
     out, Ypg = jax.vmap(jlwpr.fit, in_axes=(0, None, 0))(parts, X, Yg)
-    merged = jlwpr.merge_outputs(out)
+    merged = jlwpr.parallel.merge_outputs(out)
     assert np.all(np.asarray(jlwpr.num_rfs(whole)) > 2)
     np.testing.assert_array_equal(jlwpr.num_rfs(merged), jlwpr.num_rfs(whole))
     np.testing.assert_allclose(jnp.moveaxis(Ypg, 0, 1).reshape(Y.shape), Yp, rtol=1e-12,
                                atol=1e-12)
     sizes = {k: max(getattr(merged.config, k), getattr(whole.config, k))
              for k in ("capacity", "max_reg", "active_size")}  # vmapped: at the limits
-    np.testing.assert_allclose(jlwpr.resize(merged, **sizes).store.f,
-                               jlwpr.resize(whole, **sizes).store.f, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jlwpr.growth.resize(merged, **sizes).store.f,
+                               jlwpr.growth.resize(whole, **sizes).store.f, rtol=1e-12, atol=1e-12)
     q = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (50, 3)))
     np.testing.assert_allclose(jlwpr.predict(merged, q).mean, jlwpr.predict(whole, q).mean, rtol=1e-12,
                                atol=1e-12)
@@ -72,7 +72,7 @@ def test_groups_learn_what_the_whole_model_learns():
 
 def test_fit_parallel_on_one_device_is_fit():
     X, Y = stream()
-    a, Ya = jlwpr.fit_parallel(model(), X, Y, devices=jax.devices()[:1])
+    a, Ya = jlwpr.parallel.fit_parallel(model(), X, Y, devices=jax.devices()[:1])
     b, Yb = jlwpr.fit(model(), X, Y)
     assert_same(a, b)
     np.testing.assert_array_equal(Ya, Yb)
@@ -81,25 +81,25 @@ def test_fit_parallel_on_one_device_is_fit():
 def test_nan_target_is_skipped_by_its_group_only():
     X, Y = stream(n=40)
     Y = Y.at[5, 3].set(jnp.nan)
-    parts = jlwpr.split_outputs(model(), 2)
+    parts = jlwpr.parallel.split_outputs(model(), 2)
     Yg = jnp.moveaxis(Y.reshape(len(Y), 2, 2), 1, 0)
     out, _ = jax.vmap(jlwpr.fit, in_axes=(0, None, 0))(parts, X, Yg)
     np.testing.assert_array_equal(out.n_skipped, [0, 1])
-    merged = jlwpr.merge_outputs(out)
+    merged = jlwpr.parallel.merge_outputs(out)
     assert int(merged.n_skipped) == 1 and int(merged.n_data) == 39
 
 
 def test_invalid_splits_raise():
     s = model()
     with pytest.raises(ValueError, match="do not divide"):
-        jlwpr.split_outputs(s, 3)
+        jlwpr.parallel.split_outputs(s, 3)
     with pytest.raises(ValueError, match="single model"):
-        jlwpr.split_outputs(jlwpr.split_outputs(s, 2), 2)
+        jlwpr.parallel.split_outputs(jlwpr.parallel.split_outputs(s, 2), 2)
     X, Y = stream()
     with pytest.raises(ValueError, match="shape"):
-        jlwpr.fit_parallel(s, X, Y[:, :3])
-    assert [jlwpr.groups_for(6, d) for d in (1, 2, 3, 4, 5, 6, 8)] == [1, 2, 3, 3, 3, 6, 6]
-    assert jlwpr.groups_for(5, 2) == 1
+        jlwpr.parallel.fit_parallel(s, X, Y[:, :3])
+    assert [jlwpr.parallel.groups_for(6, d) for d in (1, 2, 3, 4, 5, 6, 8)] == [1, 2, 3, 3, 3, 6, 6]
+    assert jlwpr.parallel.groups_for(5, 2) == 1
 
 
 @pytest.mark.integration
@@ -119,7 +119,7 @@ def test_fit_parallel_on_two_host_devices_equals_fit():
         "X, Y = T.stream()\n"
         "out = {}\n"
         f"for name, chunk in {cases!r}.items():\n"
-        "    s, Yp = jlwpr.fit_parallel(getattr(T, name)(), X, Y, chunk=chunk)\n"
+        "    s, Yp = jlwpr.parallel.fit_parallel(getattr(T, name)(), X, Y, chunk=chunk)\n"
         "    out[name] = dict(Yp=np.asarray(Yp).tolist(), f=np.asarray(s.store.f).tolist(),\n"
         "                     n=np.asarray(jlwpr.num_rfs(s)).tolist())\n"
         "print(json.dumps(out))\n"

@@ -204,7 +204,7 @@ def _learning_curve(prior, mode, X, Y, epochs, norm):
         if epoch:
             state, _ = learner.fit(state, Xtr, Ytr)
         # the jitted evaluation cannot grow the model: it runs at the limits
-        test = evaluate(jlwpr.at_limits(state), Xte)
+        test = evaluate(jlwpr.growth.at_limits(state), Xte)
         errors.append(np.mean((np.asarray(test) - Yte) ** 2, 0) / Yte.var(0))
     return np.array(errors)
 

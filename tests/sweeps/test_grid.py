@@ -76,7 +76,7 @@ def _stream_alone(exp, task, cfg, stream):
         return st, (pred.mean - xy[1]) ** 2
 
     cycle = jax.jit(lambda st, x, y: jax.lax.scan(sample, st, (x, y)))
-    state = jlwpr.at_limits(init_lwpr(exp.settings, params=h))
+    state = jlwpr.growth.at_limits(init_lwpr(exp.settings, params=h))
     curves = {}
     for s in task.stages:
         var = np.var(np.asarray(stream.y[s]).reshape(-1, 6), axis=0)

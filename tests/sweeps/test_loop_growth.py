@@ -46,7 +46,7 @@ def test_growing_loop_equals_loop_at_its_ceiling(monkeypatch):
     assert 64 < grown.lwpr.config.capacity <= 1024
     np.testing.assert_array_equal(np.asarray(jlwpr.num_rfs(grown.lwpr)), rfs)
     np.testing.assert_allclose(g.q_logs[0], b.q_logs[0], rtol=0, atol=1e-12)
-    same = jlwpr.resize(grown.lwpr, capacity=1024)._replace(search=None)
+    same = jlwpr.growth.resize(grown.lwpr, capacity=1024)._replace(search=None)
     for x, y in zip(jax.tree_util.tree_leaves(same),
                     jax.tree_util.tree_leaves(big.lwpr._replace(search=None)), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
@@ -66,7 +66,7 @@ def test_loop_with_search_equals_loop_reading_all_slots(cutoff, monkeypatch):
     lw = settings.init_lwpr(cfg, norm_in, norm_out)
 
     def run(search_size):
-        s0 = loop.init(q0, jnp.zeros(6), jlwpr.resize(lw, search_size=search_size))
+        s0 = loop.init(q0, jnp.zeros(6), jlwpr.growth.resize(lw, search_size=search_size))
         return proto.run_stage(loop, model, params, s0, ref, 1, chunk=200, keep=(0,))
 
     (a, la), (b, lb) = run(64), run(0)
