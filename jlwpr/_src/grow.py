@@ -334,7 +334,8 @@ def fit_chunked(
     growing the model between them (`run_growing`). The last chunk is padded to the same length
     with rows marked invalid (no recompilation; ``chunk_fn`` skips them, `update.scan_valid`),
     and a stream shorter than ``chunk`` runs as one chunk padded to the next power of two, so
-    streams of any length compile at most ⌊log₂(chunk)⌋ + 2 chunk lengths."""
+    streams of any length compile at most ⌊log₂(chunk)⌋ + 2 chunk lengths. ``chunk_fn``'s
+    predictions, and the ones returned, are time-major: (rows, batch..., n_out)."""
     T = X.shape[0]
     n = min(chunk, 1 << max(T - 1, 0).bit_length())
     outs = []
@@ -346,8 +347,8 @@ def fit_chunked(
             xs = jnp.concatenate([xs, jnp.zeros((n - m,) + xs.shape[1:], xs.dtype)])
             ys = jnp.concatenate([ys, jnp.zeros((n - m,) + ys.shape[1:], ys.dtype)])
         state, yp = run_growing(lambda s, xs=xs, ys=ys, v=valid: chunk_fn(s, xs, ys, v), state)
-        outs.append(yp[..., :m, :])  # (batch..., rows, n_out)
+        outs.append(yp[:m])  # time-major: (rows, batch..., n_out)
     if not outs:
-        shape = jnp.shape(state.n_data) + (0, state.config.n_out)
+        shape = (0,) + jnp.shape(state.n_data) + (state.config.n_out,)
         return state, jnp.zeros(shape, state.params.w_gen.dtype)
-    return state, jnp.concatenate(outs, axis=-2)
+    return state, jnp.concatenate(outs)

@@ -336,7 +336,7 @@ def fit(
                          f"counters have {batch} batch axes")
     state = grow.resize(state, active_block=0, search_size=0)
     state, Yp = grow.fit_chunked(_fit_batch_chunk, state, X, Y, chunk)
-    return grow.resize(state, active_block=block), Yp
+    return grow.resize(state, active_block=block), jnp.moveaxis(Yp, 1, 0)
 
 
 
@@ -362,8 +362,9 @@ def fit_chunk(
     return scan_valid(update_impl, state, X, Y, valid)
 
 
-#: `fit_chunk` of a batch of models (a leading axis) on a shared stream.
-_fit_batch_chunk = jax.jit(jax.vmap(fit_chunk, in_axes=(0, None, None, None)))
+#: `fit_chunk` of a batch of models (a leading axis) on a shared stream; its predictions
+#: time-major, (rows, models, n_out), as `grow.fit_chunked` joins them.
+_fit_batch_chunk = jax.jit(jax.vmap(fit_chunk, in_axes=(0, None, None, None), out_axes=(0, 1)))
 
 
 @functools.partial(jax.jit, static_argnames=("output",))

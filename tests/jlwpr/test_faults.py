@@ -546,15 +546,17 @@ def test_load_float64_with_x64_off_says_so(tmp_path, trained):
     code = (
         "import sys, jax, jlwpr\n"
         "assert not jax.config.jax_enable_x64\n"
+        "said = []\n"
         "for act in (lambda: jlwpr.load(sys.argv[1]),\n"
         "            lambda: jlwpr.init(2, params=jlwpr.make_params(2), dtype='float64')):\n"
         "    try:\n"
         "        act()\n"
-        "        print('accepted')\n"
+        "        said.append('accepted')\n"
         "    except ValueError as e:\n"
-        "        print(e)\n"
+        "        said.append(str(e))\n"
+        "print(' | '.join(said))\n"
     )
-    msg = run_python(code, str(path))
+    msg = run_python(code, str(path))  # its last line
     assert "accepted" not in msg and msg.count("x64 mode") == 2, msg
 
 
