@@ -82,8 +82,9 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
         raise
 
 
-#: what numpy raises for a damaged archive (truncated, edited, a member missing or corrupt)
-_DAMAGED = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+#: what numpy raises, besides ValueError, for a damaged archive (truncated, edited, a member
+#: missing or corrupt)
+_DAMAGED = (OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
 def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
@@ -92,8 +93,6 @@ def _read(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray]]:
         raise FileNotFoundError(f"load: no such file {p!r}")
     try:
         return _read_archive(p)
-    except ValueError:
-        raise
     except _DAMAGED as err:
         raise ValueError(f"{p!r} is not a readable jlwpr model file (damaged or truncated: "
                          f"{type(err).__name__}: {err})") from err
