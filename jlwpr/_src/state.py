@@ -70,7 +70,7 @@ class LWPRState(NamedTuple):
     n_capped: jax.Array  #: (n_out,) int32, updates in which an RF needed a PLS direction
     #: beyond ``max_reg``.
     #: (n_out,) int32, what was not finite and so not kept: new RFs whose model was not
-    #: finite, RF updates that gave a non-finite value (the RF keeps its state before the
+    #: finite, RF updates that overflowed (the RF keeps its state before the
     #: sample), and samples whose residual-mode prior value was not finite in that output.
     n_rejected: jax.Array
     search: Search  #: the box index of the update's search for its active set.

@@ -24,7 +24,7 @@ class Flags(NamedTuple):
     pruned: jax.Array  #: an RF was pruned.
     saturated: jax.Array  #: more RFs had w > 0.001 than the active set holds.
     capped: jax.Array  #: an updated RF needed a PLS direction beyond ``max_reg``.
-    restored: jax.Array  #: (n_out,) int32: RF updates not kept, as they gave a non-finite value.
+    restored: jax.Array  #: (n_out,) int32: RF updates not kept, as they overflowed (`_kept`).
 
 
 def update_rf(
@@ -145,10 +145,17 @@ def update_store(
 
 
 def _kept(upd: jax.Array, new: RFState) -> tuple[jax.Array, jax.Array]:
-    """(kept, restored): of the RFs ``upd`` to update, those whose updated ``new`` rows are all
-    finite, and those that are not (an overflow there would poison the RF for good: it keeps
-    its state before the sample instead)."""
-    finite = finite_leaves(new, 1)
+    """(kept, restored): of the RFs ``upd`` to update, those whose updated rows kept finite
+    accumulated squares, and those that did not (an overflow there would poison the RF for
+    good: it keeps its state before the sample instead).
+
+    The sums of squares Σw x² (``var_x``), Σw s² (``SSs2``) and Σw e² (``sum_e2``) are where a
+    sample's magnitude accumulates first: the cross statistics are bounded by them
+    (Cauchy-Schwarz), and the metric guards its own step (`metric_rules`). Checking these
+    three, not every leaf, keeps the update's program small (a check of every leaf doubled
+    its compile time and cost a quarter of the update rate).
+    """
+    finite = finite_leaves((new.var_x, new.SSs2, new.sum_e2), 1)
     return upd & finite, upd & ~finite
 
 
