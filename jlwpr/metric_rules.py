@@ -9,13 +9,13 @@
   reference's rule or an optax optimizer run at the rate ``metric_rate``).
 """
 
+from jlwpr._src.config import METRIC_OPTIMIZERS
 from jlwpr._src.metric_rules import (
     LWPRRateState,
     reference_metric_optimizer,
     scale_by_lwpr_rate,
     scale_by_transient,
 )
-from jlwpr._src.params import METRIC_OPTIMIZERS
 
 __all__ = [
     "LWPRRateState",

@@ -10,8 +10,8 @@
 - ``FORMAT_VERSION``: the version `jlwpr.save` writes.
 """
 
+from jlwpr._src.config import LWPRConfig, make_config
 from jlwpr._src.io import FORMAT_VERSION
-from jlwpr._src.params import LWPRConfig, make_config
 from jlwpr._src.prior import create_from_prior
 from jlwpr._src.rf import RFState
 from jlwpr._src.update import add_rf

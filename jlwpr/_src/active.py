@@ -10,7 +10,8 @@ import jax.numpy as jnp
 
 from . import kernels, masks
 from . import search as search_lib
-from .params import LWPRConfig, LWPRParams
+from .config import LWPRConfig
+from .params import LWPRParams
 from .state import Search
 from .store import RFStore, store_distances
 

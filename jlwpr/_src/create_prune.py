@@ -11,7 +11,8 @@ import jax.numpy as jnp
 
 from . import active as active_lib
 from . import metric_rules
-from .params import LWPRConfig, LWPRParams
+from .config import LWPRConfig
+from .params import LWPRParams
 from .rf import RFState, make_rf
 from .store import RFStore, fields, layout, put_rows
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import check_active_block
+from .config import check_active_block
 from .state import LWPRState, empty_search
 from .store import fields, layout
 

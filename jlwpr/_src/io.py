@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import make_config, make_params
+from .config import make_config
+from .params import make_params
 from .state import LWPRState, empty_search, init
 from .store import empty_store
 

@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 
 from . import metric_rules
-from .params import LWPRConfig, LWPRParams
+from .config import LWPRConfig
+from .params import LWPRParams
 from .rf import RFState
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import grow
-from .params import as_stream
+from .checks import as_stream
 from .state import LWPRState, empty_search
 from .update import fit, fit_chunk
 

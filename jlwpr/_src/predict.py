@@ -10,7 +10,8 @@ import jax.numpy as jnp
 
 from . import active as active_lib
 from . import grow, kernels
-from .params import LWPRConfig, check_cutoff, check_input_array
+from .checks import check_cutoff, check_input_array
+from .config import LWPRConfig
 from .rf import RFState, project, used_directions
 from .state import LWPRState
 from .store import RFStore, fields, layout, store_distances, take_rows

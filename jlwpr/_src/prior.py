@@ -21,8 +21,8 @@ import jax.numpy as jnp
 from . import active as active_lib
 from . import create_prune, grow, kernels
 from . import search as search_lib
+from .checks import as_input, as_sample, as_stream, check_cutoff
 from .learner import Learner
-from .params import as_input, as_sample, as_stream, check_cutoff
 from .predict import Prediction, predict_one, predict_store, slot_sums, weighted_mean
 from .rf import make_rf
 from .state import LWPRState

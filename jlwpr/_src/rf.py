@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metric_rules
-from .params import LWPRConfig, LWPRParams
+from .config import LWPRConfig
+from .params import LWPRParams
 
 
 class RFState(NamedTuple):

@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 
 from . import kernels, masks
-from .params import LWPRConfig, LWPRParams
+from .config import LWPRConfig
+from .params import LWPRParams
 from .state import BLOCK, Search
 from .store import fields
 

@@ -10,16 +10,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .params import (
-    DEFAULTS,
-    LWPRConfig,
-    LWPRParams,
-    check_dtype,
-    check_params,
-    check_size,
-    make_config,
-    make_params,
-)
+from .checks import check_dtype, check_size
+from .config import LWPRConfig, make_config
+from .params import DEFAULTS, LWPRParams, check_params, make_params
 from .rf import RFState, with_linear_models
 from .store import RFStore, empty_store, layout, slot_bytes
 
@@ -61,7 +54,7 @@ class LWPRState(NamedTuple):
     params: LWPRParams  #: numeric hyperparameters (array leaves).
     n_data: jax.Array  #: () int32, accepted samples.
     #: () int32, samples skipped because x or y was not finite or, normalised, beyond
-    #: `params.sample_bound` (its squares would overflow the dtype).
+    #: `checks.sample_bound` (its squares would overflow the dtype).
     n_skipped: jax.Array
     n_refused: jax.Array  #: (n_out,) int32, RFs refused because the capacity was full (at its
     #: limit; a non-finite RF is counted in ``n_rejected``).

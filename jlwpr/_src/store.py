@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from . import kernels
-from .params import LWPRConfig, LWPRParams, make_params
+from .config import LWPRConfig
+from .params import LWPRParams, make_params
 from .rf import RFState, empty_rf
 
 

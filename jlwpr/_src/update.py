@@ -11,7 +11,9 @@ import jax.numpy as jnp
 from . import active as active_lib
 from . import create_prune, grow, kernels, masks, metric, pls
 from . import search as search_lib
-from .params import LWPRConfig, LWPRParams, as_input, as_sample, as_stream, within_bound
+from .checks import as_input, as_sample, as_stream, within_bound
+from .config import LWPRConfig
+from .params import LWPRParams
 from .rf import RFState, finite_leaves, linear_model, make_rf, tree_where
 from .state import LWPRState, Search
 from .store import RFStore, layout, put_rows, take_rows
@@ -217,7 +219,7 @@ def _update_rest(cfg, params, store, x, y, upd, read, write, kern, out):
 
 def usable(params: LWPRParams, x: jax.Array, y: jax.Array) -> jax.Array:
     """Whether the raw sample (x, y) is one the learner may take: finite and, normalised,
-    within `params.sample_bound` (beyond it its squares would overflow the RF statistics)."""
+    within `checks.sample_bound` (beyond it its squares would overflow the RF statistics)."""
     return within_bound(x / params.norm_in) & within_bound(y / params.norm_out)
 
 

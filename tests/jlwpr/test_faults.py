@@ -188,10 +188,10 @@ def test_a_target_beyond_the_dtype_is_skipped_and_counted():
 def no_sample_bound(monkeypatch):
     """The learner without its bound on a sample's size (the second line of defence alone);
     JAX's caches are cleared so that programs traced with and without it are not shared."""
-    from jlwpr._src import params as params_lib
+    from jlwpr._src import checks as checks_lib
 
     jax.clear_caches()
-    monkeypatch.setattr(params_lib, "sample_bound", lambda dtype: float("inf"), raising=False)
+    monkeypatch.setattr(checks_lib, "sample_bound", lambda dtype: float("inf"), raising=False)
     yield
     monkeypatch.undo()
     jax.clear_caches()
