@@ -43,8 +43,10 @@ def ct_search(settings, omegas, *, plant: str = "brax") -> list[dict]:
     Raises:
       ValueError: on an empty list or an omega that is not a finite positive number.
     """
+    from jlwpr._src.checks import is_positive
+
     omegas = [float(w) for w in omegas]
-    if not omegas or not all(math.isfinite(w) and w > 0 for w in omegas):
+    if not omegas or not all(is_positive(w) for w in omegas):
         raise ValueError(f"omegas must be a non-empty list of finite numbers > 0, got {omegas}")
     import jax.numpy as jnp
     import numpy as np

@@ -14,7 +14,6 @@ Nothing here imports JAX at module level: the commands configure it before it st
 from __future__ import annotations
 
 import argparse
-import math
 
 MODES = ("taylor", "residual")  #: the learner's modes (those of `jlwpr`'s prior learner).
 
@@ -125,12 +124,14 @@ def settings(args):
 
 def floats(text: str, *, positive: bool = False) -> list[float]:
     """Comma-separated numbers (an argparse type); ``positive``: each finite and > 0."""
+    from jlwpr._src.checks import is_positive
+
     try:
         out = [float(v) for v in text.split(",") if v.strip()]
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
     if not out:
         raise argparse.ArgumentTypeError(f"expected at least one number, got {text!r}")
-    if positive and not all(math.isfinite(v) and v > 0 for v in out):
+    if positive and not all(is_positive(v) for v in out):
         raise argparse.ArgumentTypeError(f"expected finite numbers > 0, got {text!r}")
     return out

@@ -22,11 +22,11 @@ Example (27 configurations, slow stage of the quick protocol, native plant)::
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
 
+from jlwpr._src import checks
 from sweeps import cli
 from sweeps.cli import floats as _floats
 
@@ -42,7 +42,7 @@ def _positive_int(text: str) -> int:
         n = int(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from err
-    if n < 1:
+    if not checks.is_whole(n, 1):
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {n}")
     return n
 
@@ -52,7 +52,7 @@ def _positive_float(text: str) -> float:
         x = float(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
-    if not (math.isfinite(x) and x > 0):
+    if not checks.is_positive(x):
         raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
     return x
 

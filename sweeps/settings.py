@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import numbers
 from typing import Any
 
 import numpy as np
 
 import jlwpr
+from jlwpr._src import checks
 
 
 class InputError(ValueError):
@@ -123,9 +122,9 @@ class Settings:
         """
         if not isinstance(self.friction, str) or self.friction not in FRICTION_READINGS:
             raise InputError(f"friction must be one of {FRICTION_READINGS}, got "
-                             f"{_shown(self.friction)}")
+                             f"{checks.shown(self.friction)}")
         if not isinstance(self.sample, str) or self.sample not in SAMPLES:
-            raise InputError(f"sample must be one of {SAMPLES}, got {_shown(self.sample)}")
+            raise InputError(f"sample must be one of {SAMPLES}, got {checks.shown(self.sample)}")
         if self.omega is None:
             object.__setattr__(self, "omega", OMEGA_DEFAULTS[self.friction])
         for name in ("omega", "zeta", "kappa", "model_scale"):
@@ -141,7 +140,7 @@ class Settings:
             raise InputError(f"dtype must be one of {LEARNER_DTYPES}, got {self.dtype!r}")
         if not isinstance(self.lwpr, dict):
             raise InputError(f"lwpr must be an object of LWPR hyperparameters, got "
-                             f"{_shown(self.lwpr)}")
+                             f"{checks.shown(self.lwpr)}")
         unknown = sorted(set(self.lwpr) - set(LWPR_NAMES))
         if unknown:
             raise InputError(f"unknown LWPR hyperparameter(s) {unknown} in lwpr; known: "
@@ -149,7 +148,7 @@ class Settings:
         for k, v in self.lwpr.items():
             if not _numeric(v):
                 raise InputError(f"lwpr.{k} must be a number (or a list of numbers), got "
-                                 f"{_shown(v)}")
+                                 f"{checks.shown(v)}")
         if "init_D" in self.lwpr:
             try:
                 init_D = init_D_value(self.lwpr["init_D"])
@@ -181,7 +180,7 @@ class Settings:
           InputError: on an unknown key or a wrong type or value (`__post_init__`).
         """
         if not isinstance(d, dict):
-            raise InputError(f"settings must be a JSON object, got {_shown(d)}")
+            raise InputError(f"settings must be a JSON object, got {checks.shown(d)}")
         d = dict(d)
         known = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(known))
@@ -189,7 +188,7 @@ class Settings:
             raise InputError(f"unknown setting(s) {unknown}; known: {known}")
         lw = d.pop("lwpr", {})
         if not isinstance(lw, dict):
-            raise InputError(f"lwpr must be an object of LWPR hyperparameters, got {_shown(lw)}")
+            raise InputError(f"lwpr must be an object of LWPR hyperparameters, got {checks.shown(lw)}")
         return cls(lwpr={**LWPR_DEFAULTS, **lw}, **d)
 
     @classmethod
@@ -232,33 +231,27 @@ LWPR_NAMES = ("init_D", "init_alpha", "penalty", "w_gen", "w_prune", "meta_rate"
 """The hyperparameters a settings file may set in ``lwpr`` (`jlwpr.make_params`, less norms)."""
 
 
-def _shown(v) -> str:
-    return f"{v!r} (a {type(v).__name__})"
-
-
-def _real(v) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
-
-
 def _numeric(v) -> bool:
     """A real number, or a (nested) list of them."""
     if isinstance(v, list | tuple | np.ndarray):
         return len(v) > 0 and all(_numeric(x) for x in v)
-    return _real(v)
+    return checks.is_number(v)
 
 
 def _positive(name: str, v) -> None:
-    if not _real(v):
-        raise InputError(f"{name} must be a number, got {_shown(v)}")
-    if not (math.isfinite(v) and v > 0):
-        raise InputError(f"{name} must be finite and > 0, got {v}")
+    """`jlwpr`'s check of a finite number > 0, as an `InputError`."""
+    try:
+        checks.positive(name, v)
+    except ValueError as err:
+        raise InputError(str(err)) from None
 
 
 def _integer(name: str, v, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-        raise InputError(f"{name} must be a whole number, got {_shown(v)}")
-    if v < lo:
-        raise InputError(f"{name} must be >= {lo}, got {v}")
+    """`jlwpr`'s check of a whole number >= ``lo``, as an `InputError`."""
+    try:
+        checks.whole(name, v, lo)
+    except ValueError as err:
+        raise InputError(str(err)) from None
 
 
 def normalisation(traj, tau_peak) -> tuple[np.ndarray, np.ndarray]:
