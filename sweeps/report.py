@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from jlwpr._src.io import atomic_file
 from sweeps.protocol import DIVERGE_DEG, divergence
 
 PAPER = {
@@ -128,15 +129,10 @@ def _finite(obj):
 
 
 def write_text(path: str, text: str) -> None:
-    """Write ``path`` atomically: a temporary file in the same folder, then `os.replace`."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Write ``path`` atomically (`jlwpr`'s `atomic_file`: a temporary file in the same folder,
+    then `os.replace`)."""
+    with atomic_file(path, "w") as f:
+        f.write(text)
 
 
 def write_json(path: str, obj) -> None:

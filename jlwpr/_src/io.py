@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import tempfile
+import secrets
 import zipfile
 import zlib
-from typing import Any
+from collections.abc import Iterator
+from typing import IO, Any
 
 import jax
 import jax.numpy as jnp
@@ -69,11 +71,37 @@ def save(path: str | os.PathLike, state: LWPRState) -> None:
         treedef=str(treedef),
     )
     arrays = {f"leaf_{i:04d}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    with atomic_file(target, "wb") as f:
+        np.savez(f, __meta__=np.asarray(json.dumps(meta)), **arrays)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """A file to write ``path`` through atomically (``mode``: ``"w"`` text, ``"wb"`` binary).
+
+    What is written goes to a temporary file in ``path``'s folder (``.NAME.<pid>.<token>.tmp``,
+    created with the permissions of an ordinary new file), flushed to disk and moved over
+    ``path`` in one ``os.replace`` when the block ends; if the block raises, or the process is
+    killed, the temporary file goes and ``path`` keeps its previous content (or stays absent),
+    never a partial one. Text is written as given (``newline=""``). The one writer of
+    `jlwpr.save` and of ``sweeps``' reports and results.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_file: mode must be 'w' or 'wb', got {mode!r}")
+    target = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=".jlwpr-", suffix=".npz.tmp", dir=folder)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = os.path.join(folder, f".{os.path.basename(target)}.{os.getpid()}."
+                                   f"{secrets.token_hex(4)}.tmp")
+        try:
+            fd = os.open(tmp, flags, 0o666)
+            break
+        except FileExistsError:
+            continue
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, __meta__=np.asarray(json.dumps(meta)), **arrays)
+        with os.fdopen(fd, mode, **({} if "b" in mode else dict(newline="", encoding="utf-8"))) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)

@@ -419,6 +419,27 @@ def test_save_is_atomic(tmp_path, trained, monkeypatch):
 def test_save_writes_the_name_given_and_replaces(tmp_path, trained):
     """``save("m")`` writes ``m`` (it wrote ``m.npz``, which ``load("m")`` then did not find)."""
     jlwpr.save(tmp_path / "m", jlwpr.init(2, 2))
+def test_atomic_file_keeps_the_previous_text_when_the_writer_dies(tmp_path):
+    """The one atomic writer (`jlwpr.save`'s, and ``sweeps``' reports and results): a block
+    that raises leaves the previous file and no temporary file; one that ends replaces the
+    file, with an ordinary new file's permissions (not a temporary file's 0600)."""
+    from jlwpr._src.io import atomic_file
+
+    path = tmp_path / "table.md"
+    with atomic_file(path) as f:
+        f.write("first\r\nline ü\n")
+    with pytest.raises(KeyboardInterrupt), atomic_file(path) as f:
+        f.write("partial")
+        raise KeyboardInterrupt("killed while writing")
+    assert path.read_bytes() == "first\r\nline ü\n".encode()
+    assert os.listdir(tmp_path) == ["table.md"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+    with pytest.raises(ValueError, match="mode"), atomic_file(path, "a"):
+        pass
+
+
     jlwpr.save(tmp_path / "m", trained)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
     assert_only(trained, jlwpr.load(tmp_path / "m"))
