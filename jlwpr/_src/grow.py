@@ -253,9 +253,12 @@ def run_growing(
     ``carry`` resized (`next_sizes`), so the result is that of a model at its ceilings. The
     capacity the rerun needs is the fullest output's live RFs after the chunk plus the creations
     it refused (an estimate: a refused RF also changes what follows). After a chunk that fitted,
-    the capacity doubles (within the limit) where an output's live RFs plus `MARGIN` times the
-    net number it gained in the chunk would not fit (`projected_need`), so that a model that is
-    still creating RFs does not pay a rerun per chunk, and one that has stopped keeps its size.
+    the model is resized once for the next chunk: the capacity doubles (within the limit) where
+    an output's live RFs plus `MARGIN` times the net number it gained in the chunk would not fit
+    (`projected_need`), so that a model that is still creating RFs does not pay a rerun per
+    chunk, and one that has stopped keeps its size; and the search's candidates take the size
+    the chunk's full reads call for (`search_size_after`). The static config changes only
+    there and in the reruns, through `resize`.
     """
     before = gauges(get(carry))
     while True:
@@ -264,13 +267,16 @@ def run_growing(
         need = int((after.live + after.refused - before.refused).max(initial=0))
         sizes = next_sizes(get(carry).config, before.counters, after.counters, need)
         if not sizes:
+            state = get(out_carry)
+            cfg = state.config
             steps, full = after.steps - before.steps, after.full - before.full
-            state = tune_search(get(out_carry), steps, full)
-            K = _room_for(state.config, projected_need(before.live, after.live),
-                          state.config.capacity, fill=1.0)
-            if K != state.config.capacity:
-                state = resize(state, capacity=K)
-            return put(out_carry, state), out
+            grown = dict(
+                capacity=_room_for(cfg, projected_need(before.live, after.live), cfg.capacity,
+                                   fill=1.0),
+                search_size=search_size_after(cfg, steps, full),
+            )
+            grown = {k: v for k, v in grown.items() if v != getattr(cfg, k)}
+            return put(out_carry, resize(state, **grown) if grown else state), out
         carry = put(carry, resize(get(carry), **sizes))
 
 
@@ -281,23 +287,23 @@ def projected_need(before: np.ndarray, after: np.ndarray) -> int:
     return int((after + MARGIN * gained).max(initial=0))
 
 
-def tune_search(after: LWPRState, steps: int, full: int) -> LWPRState:
-    """``after`` with its update's search sized to the chunk it ran, ``steps`` accepted samples
-    of which ``full`` read all slots (no result changes).
+def search_size_after(cfg, steps: int, full: int) -> int:
+    """The candidates per output the update's search should have after a chunk that ran at
+    ``cfg``'s sizes, ``steps`` accepted samples of which ``full`` read all slots (the size
+    `run_growing` resizes the model to; no result changes).
 
     Where more than 1/`FULL_SHARE` of the steps had to read all slots (more blocks near the
     query than the candidates hold), the candidates double while they stay within half the
     slots; beyond that, where more than half of the steps read all slots, the stream has no
     locality the boxes can use (e.g. shuffled rows, or RFs wider than the stream) and the
-    search is switched off.
+    search is switched off (0). Otherwise the size stays.
     """
-    cfg = after.config
     if not cfg.uses_search or steps <= 64 or full <= steps // FULL_SHARE:
-        return after
+        return cfg.search_size
     size = 2 * cfg.search_size
     if 2 * size <= cfg.capacity:
-        return _with_search_size(after, size)
-    return _with_search_size(after, 0) if 2 * full > steps else after
+        return size
+    return 0 if 2 * full > steps else cfg.search_size
 
 
 def _with_search_size(state: LWPRState, size: int) -> LWPRState:

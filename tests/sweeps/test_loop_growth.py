@@ -62,7 +62,8 @@ def test_loop_with_search_equals_loop_reading_all_slots(cutoff, monkeypatch):
     loop, model, params, ref, (norm_in, norm_out), q0 = _fast_loop(600, cutoff)
     cfg = settings.Settings(capacity=1024)
     monkeypatch.setattr(settings, "LOOP_CAPACITY", 256)
-    monkeypatch.setattr(grow, "tune_search", lambda after, steps, full: after)  # keep its size
+    monkeypatch.setattr(grow, "search_size_after",  # keep its size
+                        lambda cfg, steps, full: cfg.search_size)
     lw = settings.init_lwpr(cfg, norm_in, norm_out)
 
     def run(search_size):
