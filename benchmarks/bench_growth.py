@@ -6,7 +6,7 @@ Usage::
                                        [--capacity 1500] [--no-search] [--hold-out 11]
                                        [--compilation-cache DIR] [--out FILE.json]
 
-The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity=1500,
+The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, capacity_limit=1500,
 init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread,
 trained on the stream without every ``--hold-out``-th sample (11), on which it is tested;
 ``--hold-out 0`` trains on every sample (one ``fit`` over the whole stream, a different model:
@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
     test[:: args.hold_out or 11] = True
     train = ~test if args.hold_out else np.ones_like(test)
     Xtr, Ytr = X[train], Y[train]
-    state = jlwpr.init(18, args.outputs, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
+    state = jlwpr.init(18, args.outputs, capacity_limit=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     if args.no_search:
         state = jlwpr.growth.resize(state, search_size=0)

@@ -90,7 +90,7 @@ def bench_cross(quick: bool):
     YT = cross(G)
     res = dict(nmse=[], n_rfs=[])
     s0 = jlwpr.init(
-        2, 1, capacity=128, active_size=16, dtype=DTYPE, init_D=50.0, init_alpha=250.0, w_gen=0.2
+        2, 1, capacity_limit=128, active_limit=16, dtype=DTYPE, init_D=50.0, init_alpha=250.0, w_gen=0.2
     )
     for sd in seeds:
         rng = np.random.default_rng(sd)
@@ -148,9 +148,9 @@ def bench_puma(
     s6 = jlwpr.init(
         18,
         6,
-        capacity=capacity,
-        max_reg=max_reg,
-        active_size=active_size,
+        capacity_limit=capacity,
+        reg_limit=max_reg,
+        active_limit=active_size,
         dtype=DTYPE,
         norm_out=norm_out,
         **hyper,
@@ -191,9 +191,9 @@ def bench_puma(
     s1 = jlwpr.init(
         18,
         1,
-        capacity=capacity,
-        max_reg=max_reg,
-        active_size=active_size,
+        capacity_limit=capacity,
+        reg_limit=max_reg,
+        active_limit=active_size,
         dtype=DTYPE,
         norm_out=norm_out[:1],
         **hyper,
@@ -252,7 +252,7 @@ def bench_puma(
         cap_v = 256
 
         def run(p, X=Xj[:mv], Y=Y1[:mv], cap_v=cap_v):
-            st = jlwpr.init(18, 1, capacity=cap_v, max_reg=reg_v, active_size=act_v, params=p)
+            st = jlwpr.init(18, 1, capacity_limit=cap_v, reg_limit=reg_v, active_limit=act_v, params=p)
             return jlwpr.fit(st, X, Y)
 
         fv = jax.jit(jax.vmap(run))

@@ -5,7 +5,7 @@ Usage::
     python -m benchmarks.bench_predict [--samples 48000] [--init-d 25] [--capacity 16384]
                                         [--batches 100,1000,10000] [--conf] [--out FILE.json]
 
-The model: one output (joint 1) of the 18-D Puma stream, ``init(18, 1, capacity=16384,
+The model: one output (joint 1) of the 18-D Puma stream, ``init(18, 1, capacity_limit=16384,
 init_D=25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread, one
 `fit` over ``--samples`` samples (48,000: about 10,000 RFs; narrow RFs, a stress case of the
 store, not a learner to use). Then for each batch size B, B queries (the stream's inputs
@@ -93,7 +93,7 @@ def main(argv=None) -> dict:
 
     X, Y = dynamics.sum_of_sines_stream(dynamics.puma560(), args.samples, seed=0)
     Y = Y[:, :1]
-    state = jlwpr.init(18, 1, capacity=args.capacity, init_D=args.init_d, w_gen=0.2,
+    state = jlwpr.init(18, 1, capacity_limit=args.capacity, init_D=args.init_d, w_gen=0.2,
                        init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0))
     t = time.perf_counter()
     state, _ = jax.block_until_ready(jlwpr.fit(state, X, Y))

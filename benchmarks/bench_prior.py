@@ -27,7 +27,7 @@ import dynamics  # noqa: E402
 import jlwpr  # noqa: E402
 from benchmarks.timing import machine, timed  # noqa: E402
 
-LEARNER = dict(capacity=1024, max_reg=2, active_size=32, init_D=2.0, w_gen=0.2, init_alpha=10.0)
+LEARNER = dict(capacity_limit=1024, reg_limit=2, active_limit=32, init_D=2.0, w_gen=0.2, init_alpha=10.0)
 KAPPA = 10.0
 
 

@@ -7,7 +7,7 @@ Usage::
 The data is the 4,449-row SARCOS test file (``docs/data.md``: where to get it): 21 inputs
 (q, q̇, q̈ of a 7-DOF arm) and 7 torques. Per seed s: a fixed random split (seed s) into 3,559
 training and 890 test rows, ``passes`` passes over the training rows (a new seeded permutation per
-pass) into one 7-output model ``init(21, 7, capacity=2048, init_D=0.5, w_gen=0.2, init_alpha=50,
+pass) into one 7-output model ``init(21, 7, capacity_limit=2048, init_D=0.5, w_gen=0.2, init_alpha=50,
 norm_in=std, norm_out=std)`` (training stds), float64, one intra-op thread. It prints the test nMSE
 per joint (MSE / variance of the test torque), RFs per output, the counters, and the training
 rate: all passes, the first pass (compilation and growth included) and the later passes, with
@@ -51,7 +51,7 @@ def run_seed(data, seed: int, passes: int) -> dict:
     perm = rng.permutation(len(data))
     X, Y = data[:, :21], data[:, 21:28]
     Xtr, Ytr, Xte, Yte = X[perm[:N_TRAIN]], Y[perm[:N_TRAIN]], X[perm[N_TRAIN:]], Y[perm[N_TRAIN:]]
-    state = jlwpr.init(21, 7, capacity=2048, init_D=0.5, w_gen=0.2, init_alpha=50.0,
+    state = jlwpr.init(21, 7, capacity_limit=2048, init_D=0.5, w_gen=0.2, init_alpha=50.0,
                        norm_in=Xtr.std(0), norm_out=Ytr.std(0))
     pass_s, pass_compile_s, curve = [], [], []
     for _ in range(passes):

@@ -82,10 +82,11 @@ class Settings:
         omega, ``Settings.from_dict({**d, "friction": ...})`` takes the new default).
       kappa: pseudo-count of the prior's Taylor model in a new RF, the learner's hyperparameter
         (`jlwpr.LWPRParams`, `lwpr_params`).
-      capacity: RF slots per output at most (a ceiling: a closed loop grows to it as its
-        learner needs, a vmapped sweep allocates it).
-      active_size: RFs visited per update/prediction (top-k of the activations).
-      max_reg: PLS directions per RF.
+      capacity: RF slots per output at most (a ceiling, `jlwpr.init`'s ``capacity_limit``: a
+        closed loop grows to it as its learner needs, a vmapped sweep allocates it).
+      active_size: RFs visited per update/prediction at most (top-k of the activations; the
+        ceiling ``active_limit``).
+      max_reg: PLS directions per RF at most (the ceiling ``reg_limit``).
       lwpr: LWPR hyperparameters by the reference's names (`jlwpr.init`), without norm_in/out.
       model_scale: the controller's model is `dynamics.perturb(robot, scale=model_scale)`.
       friction: the reading of the paper's friction (eq. 9) for the true robot, and so for the
@@ -351,9 +352,9 @@ def init_lwpr(
     lw = jlwpr.init(
         3 * n,
         n,
-        capacity=settings.capacity,
-        active_size=settings.active_size,
-        max_reg=settings.max_reg,
+        capacity_limit=settings.capacity,
+        active_limit=settings.active_size,
+        reg_limit=settings.max_reg,
         diag_only=True,
         linear_cache=True,  # the closed loop predicts over all RFs at every step (cutoff 0)
         params=params,

@@ -155,7 +155,7 @@ def check_traced(state: LWPRState, caller: str, *, allocates: bool = False) -> N
             f"{caller} inside jit/vmap/scan: a traced model cannot grow, and this one has no "
             f"capacity ceiling (it holds {cfg.capacity} RF slots per output now and would grow "
             f"eagerly, so the traced run would refuse RFs the eager one keeps). Either {eager}, "
-            "or give it a ceiling, init(..., capacity=N), "
+            "or give it a ceiling, init(..., capacity_limit=N), "
             + ("which a traced fit allocates" if allocates
                else "and allocate it before tracing: state = jlwpr.growth.at_limits(state)"))
     if not allocates and not at_ceilings(cfg):

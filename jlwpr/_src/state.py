@@ -105,6 +105,9 @@ def init(
     n_in: int,
     n_out: int = 1,
     *,
+    capacity_limit: int | None = None,
+    reg_limit: int | None = None,
+    active_limit: int | None = None,
     capacity: int | None = None,
     max_reg: int | None = None,
     active_size: int | None = None,
@@ -114,49 +117,61 @@ def init(
 ) -> LWPRState:
     """Create an empty LWPR model (docs/algorithm.md §2 defaults, §8 layout; ``docs/growth.md``).
 
-    The sizes are ceilings, not allocations: the model starts with ``INITIAL_CAPACITY`` slots
-    per output, an active set of ``INITIAL_ACTIVE`` and two PLS directions per RF, and `fit`
+    Each size has two names, as in :class:`LWPRConfig`: a ceiling (``*_limit``), the most it
+    may grow to, and an allocation, what the arrays hold now. The model starts with
+    ``INITIAL_CAPACITY`` slots per output, an active set of ``INITIAL_ACTIVE`` and two PLS
+    directions per RF (each within its ceiling) unless the allocations are given, and `fit`
     (and the prior learner's and the closed loop's chunked runs) grow them between compiled
-    chunks, exactly: a run that grows equals a run that started at its limits.
+    chunks, exactly: a run that grows equals a run that started at its ceilings.
 
     Args:
       n_in: input dimension N.
       n_out: number of outputs.
-      capacity: the most RF slots per output (None: no limit); RFs beyond it are refused and
-        counted in ``n_refused``.
-      max_reg: R_max PLS directions per RF (default N, as the reference); a direction beyond
-        it is withheld and counted in ``n_capped``.
-      active_size: the largest active set an update visits (None: the capacity); a surplus of
-        RFs with w > 0.001 is counted in ``n_saturated``.
+      capacity_limit: the most RF slots per output (None: no limit); RFs beyond it are refused
+        and counted in ``n_refused``.
+      reg_limit: R_max, the most PLS directions per RF (None: N, as the reference); a
+        direction beyond it is withheld and counted in ``n_capped``.
+      active_limit: the largest active set an update visits (None: the capacity); a surplus
+        of RFs with w > 0.001 is counted in ``n_saturated``.
+      capacity: the RF slots per output allocated at the start (None: ``INITIAL_CAPACITY``,
+        or the ceiling if smaller).
+      max_reg: the PLS directions per RF allocated at the start (None: 2, or the ceiling).
+      active_size: the active set allocated at the start (None: ``INITIAL_ACTIVE``, or the
+        capacity or the ceiling if smaller).
       params: ready-made :class:`LWPRParams` (e.g. traced under ``vmap``); exclusive with the
         hyperparameter keywords.
       dtype: float dtype of the state (default JAX's default float; float64 needs x64).
       **options: the switches of :class:`LWPRConfig` (``diag_only``, ``meta``, ``update_D``,
-        ``kernel``, ``prune``, ``metric_optimizer``, ``linear_cache``) and the hyperparameters
-        of :func:`make_params` by their reference names (``init_D``, ``w_gen``, ...).
+        ``kernel``, ``prune``, ``metric_optimizer``, ``linear_cache``, ``active_block``) and
+        the hyperparameters of :func:`make_params` by their reference names (``init_D``,
+        ``w_gen``, ...).
 
     Returns:
       An :class:`LWPRState` with no RFs.
 
     Raises:
-      ValueError: on invalid shapes, switches or hyperparameter values (before any tracing).
+      ValueError: on invalid shapes, switches or hyperparameter values, or an allocation
+        above its ceiling (before any tracing).
     """
     hyper = {k: v for k, v in options.items() if k in DEFAULTS}
     switches = {k: v for k, v in options.items() if k not in DEFAULTS}
-    for name, v in (("capacity", capacity), ("max_reg", max_reg), ("active_size", active_size)):
+    for name, v in (("capacity_limit", capacity_limit), ("reg_limit", reg_limit),
+                    ("active_limit", active_limit), ("capacity", capacity),
+                    ("max_reg", max_reg), ("active_size", active_size)):
         if v is not None:
-            check_size(name, v, 2 if name != "max_reg" else 1)
-    limits = make_config(n_in, n_out, capacity_limit=capacity, reg_limit=max_reg,
-                         active_limit=active_size, capacity=2, max_reg=1, active_size=2,
+            check_size(name, v, 1 if name in ("reg_limit", "max_reg") else 2)
+    limits = make_config(n_in, n_out, capacity_limit=capacity_limit, reg_limit=reg_limit,
+                         active_limit=active_limit, capacity=2, max_reg=1, active_size=2,
                          **switches)
-    K = min(INITIAL_CAPACITY, limits.capacity_limit or INITIAL_CAPACITY)
-    cfg = dataclasses.replace(
-        limits,
-        capacity=K,
-        max_reg=min(2, limits.max_directions),
-        active_size=min(INITIAL_ACTIVE, K, limits.active_limit or K),
-        search_size=INITIAL_SEARCH,
-    )
+    K = capacity or min(INITIAL_CAPACITY, limits.capacity_limit or INITIAL_CAPACITY)
+    A = active_size or min(INITIAL_ACTIVE, K, limits.active_limit or K)
+    cfg = make_config(**{
+        **limits.to_dict(),
+        "capacity": K,
+        "max_reg": max_reg or min(2, limits.max_directions),
+        "active_size": A,
+        "search_size": max(INITIAL_SEARCH, A),
+    })
     diag_only = cfg.diag_only
     if params is None:
         params = make_params(n_in, n_out, diag_only=diag_only, dtype=dtype, **hyper)
@@ -195,16 +210,16 @@ def _check_store_fits(limits: LWPRConfig, itemsize: int) -> None:
         return
     slots = limits.n_out * K
     if slots >= 2**31:
-        raise ValueError(f"capacity = {K} gives n_out × capacity = {slots} RF slots, beyond the "
-                         "int32 slot indices (2**31)")
+        raise ValueError(f"capacity_limit = {K} gives n_out × capacity_limit = {slots} RF slots, "
+                         "beyond the int32 slot indices (2**31)")
     need = slots * slot_bytes(dataclasses.replace(limits, max_reg=limits.max_directions),
                               itemsize)
     have = _memory_bytes()
     if have and need > have:
         raise ValueError(
-            f"capacity = {K} would need {need / 1e9:.3g} GB for the store at its ceiling "
+            f"capacity_limit = {K} would need {need / 1e9:.3g} GB for the store at its ceiling "
             f"({limits.n_out} output(s) × {K} slots × {need // slots} bytes), more than this "
-            f"machine's memory ({have / 1e9:.3g} GB); give a smaller capacity, or None to "
+            f"machine's memory ({have / 1e9:.3g} GB); give a smaller capacity_limit, or None to "
             "grow without a ceiling")
 
 

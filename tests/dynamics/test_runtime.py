@@ -47,7 +47,7 @@ RUN = (
     "rng = np.random.default_rng(0)\n"
     "X = jnp.asarray(rng.uniform(-1, 1, (400, 4)))\n"
     "Y = jnp.stack([jnp.sin(3 * X[:, 0]) * X[:, 1], jnp.cos(2 * X[:, 2]) + X[:, 3]], 1)\n"
-    "s, Yp = jlwpr.fit(jlwpr.init(4, 2, capacity=32, active_size=8, init_D=4.0), X, Y)\n"
+    "s, Yp = jlwpr.fit(jlwpr.init(4, 2, capacity_limit=32, active_limit=8, init_D=4.0), X, Y)\n"
     "print(json.dumps(dict(Yp=np.asarray(Yp).tolist(), n=np.asarray(jlwpr.num_rfs(s)).tolist())))\n"
 )
 

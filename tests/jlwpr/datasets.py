@@ -59,7 +59,7 @@ def cross_data(config: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def fit_seeds(config: str, seeds, dtype=jnp.float64, capacity: int = 128, **extra):
     """Fit one learner per seed, vmapped over the seeds; returns the stacked final states."""
     s0 = jlwpr.init(
-        2, 1, capacity=capacity, active_size=32, dtype=dtype, **{**CONFIGS[config], **extra}
+        2, 1, capacity_limit=capacity, active_limit=32, dtype=dtype, **{**CONFIGS[config], **extra}
     )
     data = [cross_data(config, sd) for sd in seeds]
     X = jnp.asarray(np.stack([d[0] for d in data]), dtype)

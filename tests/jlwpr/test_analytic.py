@@ -23,7 +23,7 @@ def test_linear_1d_learned_exactly_by_one_rf():
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (3000, 1))
     Y = 1.7 * X[:, 0] - 0.4
-    s = jlwpr.init(1, 1, init_D=1e-6, capacity=8, init_lambda=0.99, final_lambda=0.99, dtype=F64)
+    s = jlwpr.init(1, 1, init_D=1e-6, capacity_limit=8, init_lambda=0.99, final_lambda=0.99, dtype=F64)
     s, _ = jlwpr.fit(s, X, Y)
     assert int(jlwpr.num_rfs(s)[0]) == 1
     Xt = np.linspace(-1, 1, 101)[:, None]
@@ -44,7 +44,7 @@ def test_linear_nd_learned_by_one_rf():
     a = np.array([1.5, -2.0, 0.7])
     X = rng.uniform(-1, 1, (20000, 3))
     Y = X @ a + 0.3
-    s = jlwpr.init(3, 1, init_D=1e-6, capacity=8, dtype=F64)
+    s = jlwpr.init(3, 1, init_D=1e-6, capacity_limit=8, dtype=F64)
     s, _ = jlwpr.fit(s, X, Y)
     assert int(jlwpr.num_rfs(s)[0]) == 1 and int(s.rfs.n_reg[0, 0]) == 3
     Xt = rng.uniform(-1, 1, (200, 3))
@@ -59,7 +59,7 @@ def test_pls_full_rank_matches_least_squares():
     sigma = 0.3
     Y = X @ np.array([1.5, -2.0]) + 0.3 + sigma * rng.standard_normal(20000)
     s = jlwpr.init(
-        2, 1, init_D=1e-12, update_D=False, capacity=4, init_lambda=1.0, final_lambda=1.0, dtype=F64
+        2, 1, init_D=1e-12, update_D=False, capacity_limit=4, init_lambda=1.0, final_lambda=1.0, dtype=F64
     )
     s, _ = jlwpr.fit(s, X, Y)
     assert int(s.rfs.n_reg[0, 0]) == 2
@@ -119,7 +119,7 @@ def test_metric_gradient_matches_grad_of_cost_on_frozen_rf(diag):
     """
     X, Y = cross_data("C", 0)
     kw = dict(init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=diag, meta=not diag, penalty=1e-2)
-    s = jlwpr.init(2, 1, capacity=64, dtype=F64, **kw)
+    s = jlwpr.init(2, 1, capacity_limit=64, dtype=F64, **kw)
     s, _ = jlwpr.fit(s, X[:3000], Y[:3000])
     cfg, p = s.config, s.params
     k = int(np.argmax(np.asarray(s.rfs.n_data[0, :, 0])))
@@ -192,7 +192,7 @@ def test_jacobian_matches_spec_formula_and_finite_differences(diag):
     s = jlwpr.init(
         2,
         1,
-        capacity=128,
+        capacity_limit=128,
         init_D=50.0,
         init_alpha=250.0,
         w_gen=0.2,
@@ -234,7 +234,7 @@ def test_given_linear_model_rf_is_exact_at_birth(n_in, diag):
     s = jlwpr.init(
         n_in,
         2,
-        capacity=8,
+        capacity_limit=8,
         init_D=0.5,
         diag_only=diag,
         norm_in=norm_in,
@@ -265,7 +265,7 @@ def test_seeded_rf_keeps_its_model_under_consistent_data():
     """Samples drawn from the given linear model leave the seeded RF's prediction unchanged."""
     rng = np.random.default_rng(7)
     c, b, g = np.array([0.2, -0.1]), 0.5, np.array([1.0, -2.0])
-    s = jlwpr.init(2, 1, capacity=8, init_D=1e-4, w_gen=1e-6, kappa=10.0, dtype=F64)
+    s = jlwpr.init(2, 1, capacity_limit=8, init_D=1e-4, w_gen=1e-6, kappa=10.0, dtype=F64)
     s = jlwpr.model.add_rf(s, c, b, g)
     X = c + rng.uniform(-0.3, 0.3, (500, 2))
     s, yp = jlwpr.fit(s, X, b + (X - c) @ g)

@@ -83,7 +83,7 @@ def test_bad_sample_shapes_raise():
 
 def test_determinism(stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"])
     a, ya = jlwpr.fit(s, X, Y)
     b, yb = jlwpr.fit(s, X, Y)
     assert np.all(np.isfinite(np.asarray(ya)))
@@ -100,7 +100,7 @@ def _same_sizes(a, b):
 
 def test_update_equals_fit(stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"])
     a, _ = jlwpr.fit(s, X[:300], Y[:300])
     b = s
     for x, y in zip(X[:300], Y[:300], strict=True):
@@ -117,7 +117,7 @@ def test_padded_chunk_rows_change_nothing(stream):
     (the oracle: the same stream with no padding; the two runs grow after different chunks, so
     they are compared at the same sizes)."""
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"])
     a, ya = jlwpr.fit(s, X[:300], Y[:300], chunk=128)  # 300 = 128 + 128 + 44 and 84 padding
     b, yb = jlwpr.fit(s, X[:300], Y[:300], chunk=300)
     assert ya.shape == (300, 1) and int(a.n_data) == 300 and int(a.n_skipped) == 0
@@ -126,7 +126,7 @@ def test_padded_chunk_rows_change_nothing(stream):
 
 def test_save_load_bit_identical_and_continues(tmp_path, stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["A"])
+    s = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["A"])
     s, _ = jlwpr.fit(s, X[:2000], Y[:2000])
     path = tmp_path / "model.npz"
     jlwpr.save(path, s)
@@ -140,7 +140,7 @@ def test_save_load_bit_identical_and_continues(tmp_path, stream):
 def test_load_reads_format_1_files(tmp_path, stream):
     """A file written before ``linear_cache`` (format 1: no ``store.lin`` leaf)."""
     X, Y = stream
-    s, _ = jlwpr.fit(jlwpr.init(2, 1, capacity=96, **CONFIGS["A"]), X[:1000], Y[:1000])
+    s, _ = jlwpr.fit(jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["A"]), X[:1000], Y[:1000])
     path = tmp_path / "model.npz"
     jlwpr.save(path, s)
     with np.load(path) as f:
@@ -167,7 +167,7 @@ def test_load_reads_format_1_files(tmp_path, stream):
 
 def test_capacity_overflow_refuses_and_keeps_rfs(stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=6, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=6, **CONFIGS["B"])
     s1, _ = jlwpr.fit(s, X[:200], Y[:200])
     assert int(jlwpr.num_rfs(s1)[0]) == 6 and int(s1.n_refused[0]) > 0
     s2, _ = jlwpr.fit(s1, X[200:2000], Y[200:2000])
@@ -181,7 +181,7 @@ def test_capacity_overflow_refuses_and_keeps_rfs(stream):
 @pytest.mark.parametrize("bad", ["x", "y", "inf"])
 def test_non_finite_sample_is_skipped(stream, bad):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"])
     s, _ = jlwpr.fit(s, X[:500], Y[:500])
     x, y = jnp.asarray(X[500]), jnp.asarray(Y[500:501])
     if bad == "x":
@@ -207,7 +207,7 @@ def test_float32_and_float64_agree(stream):
     out = {}
     with jax.enable_x64(True):
         for dt in (F32, F64):
-            s = jlwpr.init(2, 1, capacity=96, dtype=dt, **CONFIGS["B"])
+            s = jlwpr.init(2, 1, capacity_limit=96, dtype=dt, **CONFIGS["B"])
             s, yp = jlwpr.fit(s, X, Y)
             assert yp.dtype == dt and s.rfs.M.dtype == dt
             p = np.asarray(jlwpr.predict(s, G).mean, np.float64)[:, 0]
@@ -226,7 +226,7 @@ def test_vmap_over_hyperparameters_equals_separate_runs(stream):
     P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
 
     def run(p):
-        return jlwpr.fit(jlwpr.init(2, 1, capacity=96, params=p), X, Y)
+        return jlwpr.fit(jlwpr.init(2, 1, capacity_limit=96, params=p), X, Y)
 
     S, _ = jax.jit(jax.vmap(run))(P)  # traced: runs at the limits
     for i, p in enumerate(ps):
@@ -263,8 +263,8 @@ def test_numeric_hyperparameters_do_not_retrace(stream):
     """The first fit traces (its chunk length is used by no other test), the second, with other
     numbers, traces nothing."""
     X, Y = stream
-    a = jlwpr.init(2, 1, capacity=32, w_gen=0.1)
-    b = jlwpr.init(2, 1, capacity=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
+    a = jlwpr.init(2, 1, capacity_limit=32, w_gen=0.1)
+    b = jlwpr.init(2, 1, capacity_limit=32, w_gen=0.3, init_D=80.0, penalty=1e-3)
     first, second = _traces_of(lambda: jlwpr.fit(a, X[:100], Y[:100], chunk=37),
                                lambda: jlwpr.fit(b, X[:100], Y[:100], chunk=37))
     assert first, "the listener saw no trace of the first fit"
@@ -277,7 +277,7 @@ def test_short_streams_share_a_compiled_chunk(stream):
     capacity 44 is this test's alone, allocated at its limits so that no size grows in
     between)."""
     X, Y = stream
-    s = jlwpr.growth.at_limits(jlwpr.init(2, 1, capacity=44, **CONFIGS["B"]))
+    s = jlwpr.growth.at_limits(jlwpr.init(2, 1, capacity_limit=44, **CONFIGS["B"]))
     out = {}
     first, second = _traces_of(lambda: out.update(a=jlwpr.fit(s, X[:70], Y[:70])),
                                lambda: out.update(b=jlwpr.fit(out["a"][0], X[70:190], Y[70:190])))
@@ -291,16 +291,16 @@ def test_outputs_are_independent(stream):
     X, Y = stream
     X, Y = X[:2000], Y[:2000]
     Y2 = np.stack([Y, 2.0 - 3.0 * Y], 1)
-    s2, yp2 = jlwpr.fit(jlwpr.init(2, 2, capacity=96, **CONFIGS["B"]), X, Y2)
+    s2, yp2 = jlwpr.fit(jlwpr.init(2, 2, capacity_limit=96, **CONFIGS["B"]), X, Y2)
     for d in range(2):
-        s1, yp1 = jlwpr.fit(jlwpr.init(2, 1, capacity=96, **CONFIGS["B"]), X, Y2[:, d])
+        s1, yp1 = jlwpr.fit(jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"]), X, Y2[:, d])
         np.testing.assert_array_equal(jlwpr.num_rfs(s1)[0], jlwpr.num_rfs(s2)[d])
         np.testing.assert_allclose(yp1[:, 0], yp2[:, d], rtol=1e-9, atol=1e-12)
 
 
 def test_named_optax_metric_optimizer(stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, metric_optimizer="sgd", metric_rate=5.0, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, metric_optimizer="sgd", metric_rate=5.0, **CONFIGS["B"])
     s, _ = jlwpr.fit(s, X, Y)
     G, YT = cross_grid()
     assert nmse(YT, np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.2
@@ -310,14 +310,14 @@ def test_named_optax_metric_optimizer(stream):
 
 def test_update_D_off_keeps_metric(stream):
     X, Y = stream
-    s, _ = jlwpr.fit(jlwpr.init(2, 1, capacity=96, update_D=False, **CONFIGS["B"]), X, Y)
+    s, _ = jlwpr.fit(jlwpr.init(2, 1, capacity_limit=96, update_D=False, **CONFIGS["B"]), X, Y)
     act = np.asarray(s.rfs.active[0])
     np.testing.assert_array_equal(np.asarray(s.rfs.D[0])[act], 50.0)
 
 
 def test_bisquare_kernel_learns(stream):
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=128, kernel="bisquare", init_D=20.0, init_alpha=100.0, w_gen=0.2)
+    s = jlwpr.init(2, 1, capacity_limit=128, kernel="bisquare", init_D=20.0, init_alpha=100.0, w_gen=0.2)
     s, _ = jlwpr.fit(s, X, Y)
     G, YT = cross_grid()
     assert nmse(YT, np.asarray(jlwpr.predict(s, G).mean)[:, 0]) < 0.15
@@ -327,11 +327,11 @@ def test_bisquare_kernel_learns(stream):
 def test_pruning(rule):
     rng = np.random.default_rng(4)
     X = rng.uniform(-1, 1, (3000, 2))
-    s = jlwpr.init(2, 1, capacity=128, w_gen=0.2, w_prune=0.6, init_D=50.0, prune=rule)
+    s = jlwpr.init(2, 1, capacity_limit=128, w_gen=0.2, w_prune=0.6, init_D=50.0, prune=rule)
     s, _ = jlwpr.fit(s, X, cross(X))
     assert int(s.n_pruned[0]) > 0 and int(jlwpr.num_rfs(s)[0]) > 0
     # two RFs at the same centre: the rule decides which one goes
-    t = jlwpr.init(1, 1, capacity=4, w_prune=0.5, init_D=4.0, prune=rule)
+    t = jlwpr.init(1, 1, capacity_limit=4, w_prune=0.5, init_D=4.0, prune=rule)
     t = jlwpr.model.add_rf(t, jnp.zeros(1), 0.0)
     t = jlwpr.model.add_rf(t, jnp.zeros(1), 0.0)
     t = t.with_rfs(t.rfs._replace(D=t.rfs.D.at[0, 1].set(9.0), M=t.rfs.M.at[0, 1].set(3.0)))
@@ -356,7 +356,7 @@ def _long_run(T: int):
     t = np.arange(T) * 0.01
     X = np.stack([np.sin(0.31 * t) + 0.3 * np.sin(1.7 * t), np.cos(0.23 * t) * np.sin(0.05 * t)], 1)
     Y = cross(X) + 0.05 * np.sin(13.0 * t)
-    s = jlwpr.init(2, 1, capacity=256, active_size=32, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=256, active_limit=32, **CONFIGS["B"])
     counts = []  # the RF count after each tenth of the stream
     step = T // 10
     for k in range(0, T, step):
@@ -377,7 +377,7 @@ def _long_run(T: int):
 def test_sparse_prediction_equals_dense(stream, active_size):
     """The active-set prediction (with its fallback to all RFs) equals visiting all RFs."""
     X, Y = stream
-    s = jlwpr.init(2, 1, capacity=96, active_size=active_size, **CONFIGS["B"])
+    s = jlwpr.init(2, 1, capacity_limit=96, active_limit=active_size, **CONFIGS["B"])
     s, _ = jlwpr.fit(s, X, Y)
     G, _ = cross_grid()
     for cut in (0.0, 0.001, 0.1):

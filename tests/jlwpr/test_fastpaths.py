@@ -24,7 +24,7 @@ def linear_prior(x):
 
 def trained(dtype, n=300, seed=0, linear_cache=False):
     rng = np.random.default_rng(seed)
-    st = jlwpr.init(4, 2, capacity=64, active_size=4, max_reg=2, init_D=4.0, dtype=dtype,
+    st = jlwpr.init(4, 2, capacity_limit=64, active_limit=4, reg_limit=2, init_D=4.0, dtype=dtype,
                     linear_cache=linear_cache)
     X = rng.uniform(-1, 1, (n, 4)).astype(dtype)
     Y = np.stack([np.sin(2 * X[:, 0]) + X[:, 1], np.cos(X[:, 2]) * X[:, 3]], 1).astype(dtype)
@@ -139,7 +139,7 @@ def test_slot_sums_equal_numpy(capacity):
     untrustworthy slots, an output without RFs and three cutoffs."""
     dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
     rng = np.random.default_rng(capacity)
-    st = jlwpr.init(4, 3, capacity=capacity, active_size=2, max_reg=2, dtype=dtype,
+    st = jlwpr.init(4, 3, capacity_limit=capacity, active_limit=2, reg_limit=2, dtype=dtype,
                     linear_cache=True)
     st = jlwpr.growth.resize(st, capacity=capacity)  # the store at its ceiling (init starts smaller)
     K, rfs = st.config.capacity, st.rfs

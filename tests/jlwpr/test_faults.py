@@ -43,7 +43,7 @@ def trained():
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.5, 0.5, (200, 2))
     Y = np.stack([np.sin(3 * X[:, 0]), X[:, 1] ** 2], 1)
-    s = jlwpr.init(2, 2, capacity=32, active_size=8, init_D=20.0, w_gen=0.2)
+    s = jlwpr.init(2, 2, capacity_limit=32, active_limit=8, init_D=20.0, w_gen=0.2)
     s, _ = jlwpr.fit(s, jnp.asarray(X), jnp.asarray(Y))
     assert np.all(np.asarray(jlwpr.num_rfs(s)) > 2)
     return s
@@ -270,7 +270,7 @@ def test_meta_time_ordered_stream_keeps_every_rf_finite(dtype):
     """A slow time-ordered 1-D stream with fast rates drives |h| past 1e150 (float64) within
     4000 samples; in float32 it overflowed and killed two RFs by sample 6000."""
     X, Y = slow_sine(6000)
-    s = jlwpr.init(1, 1, capacity=32, active_size=8, meta=True, meta_rate=1e4, init_alpha=1000.0,
+    s = jlwpr.init(1, 1, capacity_limit=32, active_limit=8, meta=True, meta_rate=1e4, init_alpha=1000.0,
                    init_D=1.0, dtype=dtype)
     s, Yp = jlwpr.fit(s, jnp.asarray(X, dtype), jnp.asarray(Y, dtype))
     assert_rfs_finite(s)
@@ -282,7 +282,7 @@ def test_meta_time_ordered_stream_keeps_every_rf_finite(dtype):
 def test_meta_600k_time_ordered_updates_keep_every_rf_finite(dtype):
     """The issue's 6x10^5 time-ordered updates, with the rates of the short test above."""
     X, Y = slow_sine(600_000)
-    s = jlwpr.init(1, 1, capacity=32, active_size=8, meta=True, meta_rate=1e4, init_alpha=1000.0,
+    s = jlwpr.init(1, 1, capacity_limit=32, active_limit=8, meta=True, meta_rate=1e4, init_alpha=1000.0,
                    init_D=1.0, dtype=dtype)
     for k in range(0, len(X), 100_000):
         s, _ = jlwpr.fit(s, jnp.asarray(X[k:k + 100_000], dtype),
@@ -348,9 +348,12 @@ REJECTED = [
                                                        dtype="float16"), "too narrow"),
     ("meta a string", lambda _: jlwpr.init(2, meta="no"), "meta must be True or False"),
     ("diag_only a number", lambda _: jlwpr.init(2, diag_only=0), "diag_only must be True"),
-    ("capacity 0 by its name", lambda _: jlwpr.init(2, capacity=0), "^capacity must be an"),
-    ("capacity beyond memory", lambda _: jlwpr.init(2, capacity=10**9), "GB for the store"),
-    ("capacity beyond int32", lambda _: jlwpr.init(2, 3, capacity=10**9), "int32"),
+    ("capacity_limit 0 by its name", lambda _: jlwpr.init(2, capacity_limit=0),
+     "^capacity_limit must be an"),
+    ("capacity above its limit", lambda _: jlwpr.init(2, capacity=128, capacity_limit=100),
+     "capacity = 128 exceeds its limit 100"),
+    ("capacity beyond memory", lambda _: jlwpr.init(2, capacity_limit=10**9), "GB for the store"),
+    ("capacity beyond int32", lambda _: jlwpr.init(2, 3, capacity_limit=10**9), "int32"),
     ("predict cutoff NaN", lambda _: jlwpr.predict(jlwpr.init(2), jnp.zeros(2),
                                                    cutoff=float("nan")), "cutoff must be"),
     ("predict cutoff 2", lambda _: jlwpr.predict(jlwpr.init(2), jnp.zeros((3, 2)), cutoff=2),
@@ -366,13 +369,13 @@ REJECTED = [
     ("jit update, no ceiling", lambda _: jax.jit(_growing().update)(
         _growing().init(), jnp.zeros(2), jnp.zeros(1)), "no capacity ceiling"),
     ("jit update, below ceilings", lambda _: jax.jit(jlwpr.update)(
-        jlwpr.init(2, capacity=100), jnp.zeros(2), jnp.zeros(1)), "below its ceilings"),
+        jlwpr.init(2, capacity_limit=100), jnp.zeros(2), jnp.zeros(1)), "below its ceilings"),
     ("vmap fit, no ceiling", lambda _: jax.vmap(lambda p: jlwpr.fit(
         jlwpr.init(2, params=p), *_cross(50)))(_stacked_params()[1]), "no capacity ceiling"),
     ("prior jit update, no ceiling", lambda _: jax.jit(_prior().update)(
         _prior().init(), jnp.zeros(2), jnp.zeros(1)), "no capacity ceiling"),
-    ("prior jit predict, below ceilings", lambda _: jax.jit(_prior(capacity=100).predict)(
-        _prior(capacity=100).init(), jnp.zeros(2)), "below its ceilings"),
+    ("prior jit predict, below ceilings", lambda _: jax.jit(_prior(capacity_limit=100).predict)(
+        _prior(capacity_limit=100).init(), jnp.zeros(2)), "below its ceilings"),
     ("prior predict complex x", lambda _: _prior_x("predict"), "x must be real"),
     ("prior update complex y", lambda _: _prior_x("update"), "y must be real"),
     ("prior fit complex X", lambda _: _prior_x("fit"), "X must be real"),
@@ -416,9 +419,6 @@ def test_save_is_atomic(tmp_path, trained, monkeypatch):
     assert_only(trained, jlwpr.load(path))
 
 
-def test_save_writes_the_name_given_and_replaces(tmp_path, trained):
-    """``save("m")`` writes ``m`` (it wrote ``m.npz``, which ``load("m")`` then did not find)."""
-    jlwpr.save(tmp_path / "m", jlwpr.init(2, 2))
 def test_atomic_file_keeps_the_previous_text_when_the_writer_dies(tmp_path):
     """The one atomic writer (`jlwpr.save`'s, and ``sweeps``' reports and results): a block
     that raises leaves the previous file and no temporary file; one that ends replaces the
@@ -440,6 +440,9 @@ def test_atomic_file_keeps_the_previous_text_when_the_writer_dies(tmp_path):
         pass
 
 
+def test_save_writes_the_name_given_and_replaces(tmp_path, trained):
+    """``save("m")`` writes ``m`` (it wrote ``m.npz``, which ``load("m")`` then did not find)."""
+    jlwpr.save(tmp_path / "m", jlwpr.init(2, 2))
     jlwpr.save(tmp_path / "m", trained)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
     assert_only(trained, jlwpr.load(tmp_path / "m"))

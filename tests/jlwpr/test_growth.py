@@ -39,7 +39,7 @@ def test_growing_run_equals_run_at_limits(stream4):
     """Capacity, active set and PLS depth all grow, and every leaf and prediction equals the run
     that started at the limits (float64, 1e-12)."""
     X, Y = stream4
-    s0 = jlwpr.init(4, 1, capacity=256, init_D=2.0, w_gen=0.2)
+    s0 = jlwpr.init(4, 1, capacity_limit=256, init_D=2.0, w_gen=0.2)
     assert (s0.config.capacity, s0.config.max_reg, s0.config.active_size) == (64, 2, 8)
     grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
     big, yp_big = jlwpr.fit(jlwpr.growth.at_limits(s0), X, Y, chunk=1000)
@@ -58,7 +58,7 @@ def test_hard_limits_are_counted_as_at_limits(stream4):
     """At a ceiling the model refuses, saturates or withholds, counts it, and still equals the
     run allocated at the ceilings."""
     X, Y = stream4
-    s0 = jlwpr.init(4, 1, capacity=24, max_reg=2, active_size=4, init_D=2.0, w_gen=0.2)
+    s0 = jlwpr.init(4, 1, capacity_limit=24, reg_limit=2, active_limit=4, init_D=2.0, w_gen=0.2)
     grown, yp = jlwpr.fit(s0, X, Y, chunk=1000)
     big, yp_big = jlwpr.fit(jlwpr.growth.at_limits(s0), X, Y, chunk=1000)
     assert grown.config.capacity == 24 and int(jlwpr.num_rfs(grown)[0]) == 24
@@ -73,7 +73,7 @@ def test_hard_limits_are_counted_as_at_limits(stream4):
 def test_withheld_directions_are_counted(stream4):
     """With max_reg = 2 the RFs that need a third direction are counted in n_capped."""
     X, Y = stream4
-    s, _ = jlwpr.fit(jlwpr.init(4, 1, max_reg=2, init_D=2.0, w_gen=0.2), X, Y)
+    s, _ = jlwpr.fit(jlwpr.init(4, 1, reg_limit=2, init_D=2.0, w_gen=0.2), X, Y)
     assert s.config.max_reg == 2
     assert int(s.n_capped[0]) > 0
 
@@ -85,7 +85,7 @@ def test_traced_fit_runs_at_its_limits_or_refuses():
     blocks for the eager updates after it."""
     X, Y = cross_data("B", 1)
     X, Y = X[:1500], Y[:1500]
-    s0 = jlwpr.init(2, 1, capacity=96, **CONFIGS["B"])
+    s0 = jlwpr.init(2, 1, capacity_limit=96, **CONFIGS["B"])
     traced, _ = jax.jit(jlwpr.fit)(s0, X, Y)
     assert traced.config.capacity == 96
     assert traced.config.active_block == s0.config.active_block == 8
@@ -172,7 +172,7 @@ def test_resize_keeps_predictions_and_refuses_shrinking():
     np.testing.assert_array_equal(jlwpr.num_rfs(r), jlwpr.num_rfs(s))
     with pytest.raises(ValueError, match="grow"):
         jlwpr.growth.resize(s, capacity=s.config.capacity // 2)
-    limited = jlwpr.init(2, 1, capacity=100)
+    limited = jlwpr.init(2, 1, capacity_limit=100)
     with pytest.raises(ValueError, match="up to 100"):
         jlwpr.growth.resize(limited, capacity=128)
     for bad in (1, -2, 2.0, True):
@@ -348,6 +348,6 @@ def test_active_set_in_blocks_equals_one_vectorised_update(block):
     _assert_states_equal(a, b, tol=1e-10)
     # the blocks were needed: an active set of `block` RFs saturates on this stream
     small = jlwpr.fit(jlwpr.init(18, 3, init_D=0.25, w_gen=0.2, init_alpha=50.0,
-                                 norm_in=X.std(0), norm_out=Y.std(0), active_size=block),
+                                 norm_in=X.std(0), norm_out=Y.std(0), active_limit=block),
                       X, Y, chunk=500)[0]
     assert int(small.n_saturated.sum()) > 0

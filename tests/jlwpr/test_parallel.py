@@ -24,12 +24,12 @@ def stream(n=300, n_out=4, seed=0):
 
 
 def model(n_out=4):
-    return jlwpr.init(3, n_out, capacity=24, active_size=8, init_D=4.0, w_gen=0.3)
+    return jlwpr.init(3, n_out, capacity_limit=24, active_limit=8, init_D=4.0, w_gen=0.3)
 
 
 def growing_model():
     """Narrower RFs and room: in chunks of 100 of `stream`, 64 -> 128 slots, active set 8 -> 32."""
-    return jlwpr.init(3, 4, capacity=128, init_D=16.0, w_gen=0.3)
+    return jlwpr.init(3, 4, capacity_limit=128, init_D=16.0, w_gen=0.3)
 
 
 def assert_same(a, b):

@@ -82,7 +82,7 @@ def test_onedim_parity():
     for seed in range(3):
         X, Y = onedim_data(seed)
         s = jlwpr.init(
-            1, 1, init_D=20.0, penalty=1e-4, init_alpha=40.0, capacity=64, active_size=16
+            1, 1, init_D=20.0, penalty=1e-4, init_alpha=40.0, capacity_limit=64, active_limit=16
         )
         s, _ = jlwpr.fit(s, X, Y)
         p, c, _ = jlwpr.predict(s, xt[:, None], conf=True, cutoff=0.0)

@@ -34,7 +34,7 @@ def random_x(rng):
     )
 
 
-SIZES = dict(capacity=32, max_reg=2, active_size=8, init_D=0.5)
+SIZES = dict(capacity_limit=32, reg_limit=2, active_limit=8, init_D=0.5)
 
 
 def empty(norm_in, **kw):
@@ -174,7 +174,7 @@ def test_vmap_over_perturbed_priors_equals_separate_runs(robot, norm_in):
 
     def run(r, p):
         traces.append(1)
-        learner = jlwpr.with_prior(jlwpr.lwpr(18, 6, capacity=32, max_reg=2, active_size=8),
+        learner = jlwpr.with_prior(jlwpr.lwpr(18, 6, capacity_limit=32, reg_limit=2, active_limit=8),
                                    dynamics.make_prior(r, "full"))
         state, _ = learner.fit(learner.init(params=p), X, Y)
         return learner.predict(state, X[-1] + 0.05)[1].mean, jlwpr.num_rfs(state)
@@ -191,7 +191,7 @@ def test_vmap_over_perturbed_priors_equals_separate_runs(robot, norm_in):
 
 
 def _learning_curve(prior, mode, X, Y, epochs, norm):
-    base = jlwpr.lwpr(18, Y.shape[1], capacity=512, max_reg=2, active_size=32, init_D=2.0,
+    base = jlwpr.lwpr(18, Y.shape[1], capacity_limit=512, reg_limit=2, active_limit=32, init_D=2.0,
                       norm_in=norm, w_gen=0.2, init_alpha=10.0, kappa=10.0)
     learner = jlwpr.with_prior(base, prior, mode=mode)
     state = learner.init()
