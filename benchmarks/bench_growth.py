@@ -10,7 +10,7 @@ The learner is the one of ``docs/growth.md``'s measurements: ``init(18, n_out, c
 init_D=0.25, w_gen=0.2, init_alpha=50, norm_in=std, norm_out=std)``, float64, one thread,
 trained on the stream without every ``--hold-out``-th sample (11), on which it is tested;
 ``--hold-out 0`` trains on every sample (one ``fit`` over the whole stream, a different model:
-``docs/measurements.md``, "Compilations of `fit` and the stream's hold-out") and reports the
+``docs/speed_lwpr.md``, "Accuracy on the Puma stream") and reports the
 nMSE on every 11th one, in-sample.
 ``--init-d`` sets init_D (larger: narrower RFs, more of them), ``--capacity`` the ceiling of
 RFs per output, ``--no-search`` switches the search for the active set off,

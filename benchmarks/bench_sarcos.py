@@ -1,4 +1,4 @@
-"""LWPR on real robot data: the SARCOS arm's inverse dynamics (figures: docs/measurements.md).
+"""LWPR on real robot data: the SARCOS arm's inverse dynamics (figures: docs/speed_sarcos.md).
 
 Usage::
 

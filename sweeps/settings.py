@@ -326,7 +326,7 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
 #: RF slots per output a closed loop's learner starts with. Each size compiles the loop anew
 #: (about a minute on 2 CPU cores), and the paper's learner holds about 600 RFs per output
 #: after its first slow cycle, past 75 % of 512 slots, so starting at 512 cost one compilation
-#: more in every protocol (docs/measurements.md, "Compilations of the closed loop").
+#: more in every protocol (docs/speed_compile.md, "The closed loop").
 LOOP_CAPACITY = 1024
 
 
