@@ -9,10 +9,13 @@ from dynamics.friction import coulomb, friction
 from dynamics.kinematics import fkine, link_frames
 from dynamics.model import bias_forces, forward_dynamics, gravity, inverse_dynamics, mass_matrix
 from dynamics.plant import (
+    MjxState,
     NativeState,
     Plant,
     brax_plant,
     brax_system,
+    mjx_plant,
+    mjx_system,
     native_plant,
     rollout,
 )
@@ -30,11 +33,14 @@ from dynamics.robot import (
 from dynamics.streams import sum_of_sines_stream
 
 __all__ = [
+    "MjxState",
     "NativeState",
     "Plant",
     "brax_plant",
     "brax_system",
     "coulomb",
+    "mjx_plant",
+    "mjx_system",
     "native_plant",
     "rollout",
     "PRIOR_KINDS",

@@ -1,16 +1,21 @@
 """Plants: the simulated robot as a pair of pure functions, ``init(q, qd) -> state`` and
 ``step(state, tau) -> state``, in the style of optax's ``GradientTransformation``.
 
-Two plants share the interface (docs/experiment.md §2, docs/robot.md §4):
+Three plants share the interface (docs/experiment.md §2, docs/robot.md §4):
 
 - `native_plant`: classical RK4 on `dynamics.forward_dynamics` (RNEA model + armature + viscous
   and asymmetric Coulomb friction), which is evaluated in O(n) by the articulated-body algorithm
   of `dynamics.aba` and is fast under jit on CPU.
 - `brax_plant`: brax's generalized pipeline (semi-implicit Euler) on the MJCF of `dynamics.mjcf`
   with exact inertials; viscous friction is joint damping, armature is joint armature, and the
-  asymmetric Coulomb term is subtracted from the commanded torque by us.
+  asymmetric Coulomb term is subtracted from the commanded torque by us. The experiment's
+  default (docs/plant_notes.md).
+- `mjx_plant`: MuJoCo's own JAX port, ``mujoco.mjx`` (``mjx.step``, Euler), on the same MJCF with
+  the same Coulomb handling: the same semi-implicit Euler step as brax (equal to MuJoCo's C
+  ``mj_step`` to round-off, to brax within brax's inexact M^-1), without brax (which is no
+  longer maintained and pins ``mujoco<4``); the way out when brax goes.
 
-Both model the same continuous system,
+All three model the same continuous system,
 
     M(q) qdd = tau - C(q, qd) qd - G(q) - G^2 B qd - |G| Tc(sign qd),
 
@@ -23,7 +28,7 @@ smooth; a step in which some qd_j changes sign integrates across the Coulomb jum
 error O(dt * |G|(Tc+ - Tc-) / M_jj * dt) instead of O(dt^5), so a trajectory with finitely many
 reversals has a global error O(dt) with a small constant; in sticking phases (|net torque|
 below the Coulomb level) both plants chatter about qd = 0 with amplitude ~ dt |G| Tc / M_jj (no
-stiction model, as in RTB). The brax plant is first order everywhere: error O(dt).
+stiction model, as in RTB). The brax and mjx plants are first order everywhere: error O(dt).
 """
 
 from __future__ import annotations
@@ -209,7 +214,8 @@ def brax_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:
         qd_k+1  = qd_k + dt qdd_k,        q_k+1 = q_k + dt qd_k+1
 
     (damping explicit: brax's default ``matrix_inv_iterations = 10`` keeps M^{-1} by Newton-Schulz
-    iteration, warm-started from the previous step, which converges to machine precision here).
+    iteration, warm-started from the previous step: exact at ``init``, then within about 5e-9
+    of the forward dynamics relative to |qdd|, measured against `mjx_plant` and ``mj_step``).
     ``state.qdd`` after a step is qdd_k, the forward dynamics at the state before the step. First
     order: global error O(dt). Compiling a scan over this step takes ~10-20 s on CPU.
 
@@ -245,6 +251,79 @@ def _brax_step(robot: Robot, sys, state, tau: jax.Array):
     from brax.generalized import pipeline
 
     return pipeline.step(sys, state, tau - coulomb(robot, state.qd))
+
+
+class MjxState(NamedTuple):
+    """State of `mjx_plant`."""
+
+    q: jax.Array  #: (n,) joint positions (rad).
+    qd: jax.Array  #: (n,) joint velocities (rad/s).
+    qdd: jax.Array  #: (n,) the acceleration used by the last step (zeros after ``init``).
+
+
+def mjx_system(robot: Robot, dt: float = 5e-4):
+    """``(model, data)``: ``mujoco.mjx.put_model(dynamics.mjcf.mj_model(robot, dt))`` and a
+    blank ``mjx.make_data`` of it, both with MJX's JAX implementation (``impl="jax"``), float64
+    where JAX's x64 is on. mjx's Warp messages are silenced."""
+    _import_mjx()
+    from mujoco import mjx
+
+    from dynamics.mjcf import mj_model
+
+    model = mjx.put_model(mj_model(robot, dt), impl="jax")
+    return model, mjx.make_data(model, impl="jax")
+
+
+def mjx_plant(robot: Robot, dt: float = 5e-4, *, torque_limit=None) -> Plant:
+    """The robot simulated by MuJoCo's MJX (``mjx.step``, the Euler integrator).
+
+    The same MJCF as `brax_plant` (joint damping G^2 B, armature G^2 Jm, motors with gear 1,
+    ``eulerdamp`` disabled) and the same step: ``ctrl = tau - |G| Tc(sign qd_k)``, then
+
+        qdd_k   = M(q_k)^{-1} (ctrl - C(q_k, qd_k) qd_k - G(q_k) - G^2 B qd_k)   (Cholesky)
+        qd_k+1  = qd_k + dt qdd_k,        q_k+1 = q_k + dt qd_k+1
+
+    ``state.qdd`` after a step is qdd_k (MuJoCo's ``qacc``), as brax's ``state.qdd``. It equals
+    MuJoCo's C ``mj_step`` to round-off, and the brax plant to brax's Newton-Schulz M^{-1}
+    (`docs/plant_notes.md`).
+
+    The state holds only (q, qd, qdd): with contacts off nothing else of ``mjx.Data`` carries
+    from one step to the next (the constraint solver's warm start has no constraints to serve),
+    so each step fills a blank ``Data`` built once here, and a scan carries 18 numbers instead of
+    brax's kinematic caches.
+
+    Args:
+      robot: an unbatched, concrete `Robot` (the MJCF is built from numbers at construction).
+      dt: step (s); the experiment uses 5e-4.
+      torque_limit: optional symmetric saturation, as in `native_plant`.
+
+    Returns:
+      A `Plant` whose states are `MjxState`.
+    """
+    dt, torque_limit = _check_robot(robot, dt, torque_limit)
+    model, data = mjx_system(robot, dt)
+    n, dtype = robot.n, robot.a.dtype
+
+    def init(q, qd) -> MjxState:
+        q, qd = _check("q", q, n, dtype), _check("qd", qd, n, dtype)
+        return MjxState(q=q, qd=qd, qdd=jnp.zeros_like(qd))
+
+    def step(state: MjxState, tau) -> MjxState:
+        _check_state(state, n, dtype)
+        tau = _saturate(_check("tau", tau, n, dtype), torque_limit)
+        return _mjx_step(robot, model, data, state, tau)
+
+    return Plant(init=init, step=step, dt=dt)
+
+
+def _mjx_step(robot: Robot, model, data, state, tau: jax.Array) -> MjxState:
+    """One step of `mjx_plant` (no checks; ``model`` may be traced, e.g. its
+    ``opt.timestep``; ``data`` is a blank ``mjx.Data`` of it)."""
+    from mujoco import mjx
+
+    d = data.replace(qpos=state.q, qvel=state.qd, ctrl=tau - coulomb(robot, state.qd))
+    d = mjx.step(model, d)
+    return MjxState(q=d.qpos, qd=d.qvel, qdd=d.qacc)
 
 
 def rollout(

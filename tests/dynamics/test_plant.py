@@ -360,3 +360,130 @@ def test_mjx_import_from_threads_keeps_stdout():
     assert p.returncode == 0, p.stderr[-2000:]
     assert "stdout still here True" in p.stdout
     assert "Failed to import warp" not in p.stdout + p.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# (6) The MJX plant: MuJoCo's JAX port, the same Euler step as brax, against MuJoCo's C mj_step
+# and the brax plant over a torque sequence, under jit and vmap.
+
+
+def _has_mjx() -> bool:
+    try:
+        plants._import_mjx()
+    except ImportError:
+        return False
+    return True
+
+
+needs_mjx = pytest.mark.skipif(not _has_mjx(), reason="mujoco.mjx is not importable")
+
+MJX_STEPS = 400  # 0.2 s at DT
+#: Tolerances: brax's own one-step test grants its qdd 1e-9 rad/s^2 against the forward dynamics;
+#: that bound integrated over the horizon gives qd and q.
+MJX_TOL = {"qdd": 1e-9, "qd": 1e-9 * MJX_STEPS * DT, "q": 1e-9 * (MJX_STEPS * DT) ** 2}
+#: brax's M^-1 is exact only at `init`: later steps refine the previous step's inverse by 10
+#: Newton-Schulz iterations, and its qdd is off the forward dynamics by up to 7e-8 rad/s^2 here
+#: (5e-9 relative, at |qd| up to 17 rad/s); the one-step test above does not see it. Against
+#: brax the same rule from 1e-6 rad/s^2.
+BRAX_TOL = {k: 1e3 * v for k, v in MJX_TOL.items()}
+
+
+def _mjx_torques(robot, seed):
+    """Gravity at Q0 plus a random walk of +-20 N m (smooth enough to keep the arm in range,
+    rough enough that velocities reverse, i.e. the Coulomb term switches)."""
+    rng = np.random.default_rng(seed)
+    walk = np.cumsum(rng.uniform(-4.0, 4.0, (MJX_STEPS, robot.n)), axis=0)
+    return np.asarray(dynamics.gravity(robot, jnp.asarray(Q0)))[None] + np.clip(walk, -20, 20)
+
+
+MJX_QD0 = np.array([0.5, -0.4, 0.3, -1.0, 0.8, -1.2])
+
+
+def _trace(plant, taus):
+    """(q, qd, qdd) after each step of a scan from (Q0, MJX_QD0)."""
+
+    def body(s, tau):
+        s = plant.step(s, tau)
+        return s, (s.q, s.qd, s.qdd)
+
+    return jax.lax.scan(body, plant.init(jnp.asarray(Q0), jnp.asarray(MJX_QD0)), taus)[1]
+
+
+@pytest.fixture(scope="module")
+def mjx_runs(robot):
+    """The MJX plant on two torque sequences: singly (jit) and as a batch of two (jit(vmap))."""
+    plant = plants.mjx_plant(robot, DT)
+    taus = np.stack([_mjx_torques(robot, 7), _mjx_torques(robot, 8)])
+    single = jax.jit(lambda t: _trace(plant, t))
+    singles = [jax.tree.map(np.asarray, single(t)) for t in taus]
+    batch = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda t: _trace(plant, t)))(taus))
+    return taus, singles, batch
+
+
+def _mj_step_trace(robot, taus):
+    """The same run in MuJoCo's C ``mj_step`` on the same model (Coulomb into ctrl, as the plant)."""
+    model = mjcf.mj_model(robot, DT)
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = Q0, MJX_QD0
+    out = []
+    for tau in taus:
+        data.ctrl[:] = tau - np.asarray(plants.coulomb(robot, jnp.asarray(data.qvel)))
+        mujoco.mj_step(model, data)
+        out.append((data.qpos.copy(), data.qvel.copy(), data.qacc.copy()))
+    return tuple(np.stack(x) for x in zip(*out, strict=True))
+
+
+def _assert_traces_close(a, b, what, tol=MJX_TOL):
+    for name, x, y in zip(("q", "qd", "qdd"), a, b, strict=True):
+        err = np.abs(x - y).max()
+        assert err < tol[name], (what, name, err)
+
+
+@needs_mjx
+def test_mjx_plant_equals_mujoco_mj_step(robot, mjx_runs):
+    taus, singles, _ = mjx_runs
+    for tau, run in zip(taus, singles, strict=True):
+        ref = _mj_step_trace(robot, tau)
+        # measured 2e-17 rad, 3e-16 rad/s, 1e-13 rad/s^2: the same algorithm in float64
+        _assert_traces_close(run, ref, "mj_step")
+        assert np.any(np.diff(np.sign(run[1]), axis=0) != 0)  # some joint's velocity reversed
+    # qdd is the forward dynamics (with Coulomb) at the state before the step, as brax's
+    q = np.concatenate([Q0[None], singles[0][0][:-1]])
+    qd = np.concatenate([MJX_QD0[None], singles[0][1][:-1]])
+    fd = jax.vmap(lambda q, qd, t: dynamics.forward_dynamics(robot, q, qd, t))
+    err = np.abs(singles[0][2] - np.asarray(fd(q, qd, taus[0]))).max()
+    assert err < MJX_TOL["qdd"], err
+
+
+@needs_mjx
+def test_mjx_plant_equals_brax_plant(robot, mjx_runs):
+    taus, singles, _ = mjx_runs
+    brax = plants.brax_plant(robot, DT)
+    ref = jax.tree.map(np.asarray, jax.jit(lambda t: _trace(brax, t))(taus[0]))
+    # measured 3.3e-10 rad, 2.2e-9 rad/s, 7e-8 rad/s^2: brax's Newton-Schulz M^-1 (BRAX_TOL)
+    _assert_traces_close(singles[0], ref, "brax", BRAX_TOL)
+
+
+@needs_mjx
+def test_mjx_plant_vmap_equals_single_runs(mjx_runs):
+    _, singles, batch = mjx_runs
+    for i, run in enumerate(singles):
+        for x, y in zip(run, batch, strict=True):
+            np.testing.assert_allclose(y[i], x, rtol=0, atol=1e-12)
+
+
+@needs_mjx
+def test_mjx_plant_checks_its_input(robot):
+    n = robot.n
+    plant = plants.mjx_plant(robot, DT)
+    with pytest.raises(ValueError):
+        plant.init(jnp.zeros(n - 1), jnp.zeros(n))
+    with pytest.raises(ValueError):
+        plant.step(plant.init(jnp.zeros(n), jnp.zeros(n)), jnp.zeros(n + 1))
+    with pytest.raises(ValueError):
+        plants.mjx_plant(jax.tree.map(lambda x: jnp.stack([x, x]), robot))
+    with pytest.raises(ValueError):
+        plants.mjx_plant(robot, dt=0.0)
+    s = plant.init(jnp.zeros(n), jnp.zeros(n))
+    assert isinstance(s, plants.MjxState) and s.q.dtype == jnp.float64
+    np.testing.assert_array_equal(s.qdd, np.zeros(n))
