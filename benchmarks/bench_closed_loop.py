@@ -2,7 +2,7 @@
 
 Usage::
 
-    python -m benchmarks.bench_closed_loop [--plant brax|native] [--cycles 2] [--repeat 3]
+    python -m benchmarks.bench_closed_loop [--plant brax|native|mjx] [--cycles 2] [--repeat 3]
                                             [--sample observed|desired] [--cutoff C]
                                             [--config FILE.json] [--out FILE.json]
 
@@ -49,7 +49,7 @@ from sweeps.trajectory import SPEEDS, joint_trajectory  # noqa: E402
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--plant", choices=("brax", "native", "mjx"), default="brax")
     p.add_argument("--cycles", type=int, default=2)
     p.add_argument("--controllers", default="full,gravity,none,full-residual")
     p.add_argument("--config", default=None)

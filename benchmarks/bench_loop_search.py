@@ -3,7 +3,7 @@
 Usage::
 
     python -m benchmarks.bench_loop_search [--slow 3] [--fast 3] [--capacity 4096]
-                                            [--plant brax|native] [--out FILE.json]
+                                            [--plant brax|native|mjx] [--out FILE.json]
 
 The paper's learner (Taylor RFs from the +10 % full model) runs the closed loop of
 ``python -m sweeps.paper``: ``--slow`` slow then ``--fast`` fast asterisk cycles from an empty
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     p.add_argument("--slow", type=int, default=3)
     p.add_argument("--fast", type=int, default=3)
     p.add_argument("--capacity", type=int, default=4096)
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--plant", choices=("brax", "native", "mjx"), default="brax")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     settings = Settings(capacity=a.capacity)

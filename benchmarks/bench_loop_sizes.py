@@ -3,7 +3,7 @@
 Usage::
 
     python -m benchmarks.bench_loop_sizes [--capacities 1024,2048,4096] [--controller full]
-                                          [--plant brax|native] [--out FILE.json]
+                                          [--plant brax|native|mjx] [--out FILE.json]
 
 For each capacity (RF slots per output) the LWPR controller's loop chunk of
 ``python -m sweeps.paper`` (864 control steps of the slow asterisk, the experiment's default
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--capacities", default="1024,2048,4096")
     p.add_argument("--controller", default="full")
-    p.add_argument("--plant", choices=("brax", "native"), default="brax")
+    p.add_argument("--plant", choices=("brax", "native", "mjx"), default="brax")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     exp = experiment()  # the experiment's robot, model, gains and normalisation

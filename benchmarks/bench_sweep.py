@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1,8,32,64")
     ap.add_argument("--task", choices=("loop", "stream"), default="loop")
-    ap.add_argument("--plant", choices=("brax", "native"), default="native")
+    ap.add_argument("--plant", choices=("brax", "native", "mjx"), default="native")
     ap.add_argument("--cycles", type=int, default=1, help="fast asterisk cycles per configuration")
     ap.add_argument("--config", default=None, help="base settings JSON")
     ap.add_argument("--at-ceiling", action="store_true",

@@ -34,7 +34,7 @@ def ct_search(settings, omegas, *, plant: str = "brax") -> list[dict]:
       settings: a `sweeps.settings.Settings` (friction reading, model_scale, zeta); its omega
         is not used.
       omegas: PD natural frequencies (rad/s), each finite and > 0.
-      plant: ``"brax"`` (the experiment's) or ``"native"``.
+      plant: ``"brax"`` (the experiment's), ``"native"`` or ``"mjx"``.
 
     Returns:
       One dict per omega, in order: ``omega``, ``rms`` (per joint, deg), ``avg`` (deg),

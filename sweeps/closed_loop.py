@@ -11,15 +11,15 @@ Each control step k (period ``dt_control``):
    (default) at (q, qd, qdd_obs), ``sample="desired"`` at x* = (q, qd, qdd_d), the prediction's
    own query (docs/experiment.md §5). ``qdd_source="plant"``
    (default) takes qdd_obs from the plant's acceleration at (q, qd, u), the start of the hold (an
-   ideal accelerometer: brax's ``state.qdd`` of the first substep; the forward dynamics of the true
-   robot for the native plant), so the sample is exact inverse dynamics of the plant;
+   ideal accelerometer: the brax or mjx plant's ``state.qdd`` of the first substep; the forward
+   dynamics of the true robot for the native plant), so the sample is exact inverse dynamics of the plant;
    ``qdd_source="diff"`` uses the mean acceleration over the hold, (qd_{k+1} - qd_k) / dt_control.
 
 Everything numeric (gains, the LWPR hyperparameters in ``state.lwpr.params``, the prior's
 pseudo-count kappa among them, the controller's model) is an argument of the jitted ``run``; the switches
 (controller, prior kind, mode, plant, step sizes) are a static `LoopConfig`. So
-``jax.vmap(run, in_axes=(...))`` maps over hyperparameters (the brax plant is built from the
-concrete true robot; the model may be traced).
+``jax.vmap(run, in_axes=(...))`` maps over hyperparameters (the brax and mjx plants are built
+from the concrete true robot; the model may be traced).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 import jlwpr
 from dynamics.model import forward_dynamics
-from dynamics.plant import brax_plant, native_plant
+from dynamics.plant import brax_plant, mjx_plant, native_plant
 from dynamics.priors import make_prior
 from dynamics.robot import Robot
 from sweeps.control import Gains, learner_input, pd
@@ -40,7 +40,11 @@ from sweeps.settings import SAMPLES
 
 DT_CONTROL = 1.0 / 400.0  #: control and learning period (s): the paper's 400 Hz.
 CONTROLLERS = ("ct", "lwpr")
-PLANTS = ("brax", "native")
+PLANTS = ("brax", "native", "mjx")
+#: The plants whose state carries ``.qdd``, the acceleration of its last step (brax's and mjx's
+#: Euler step): the loop's ideal accelerometer reads it instead of recomputing it.
+QDD_PLANTS = ("brax", "mjx")
+_MAKERS = {"brax": brax_plant, "native": native_plant, "mjx": mjx_plant}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +56,8 @@ class LoopConfig:
       prior: prior kind of `dynamics.make_prior` for LWPR (``full``, ``rbd``, ``gravity``,
         ``none``); CT always uses ``full``.
       mode: ``"taylor"`` (the paper) or ``"residual"``.
-      plant: ``"brax"`` or ``"native"``.
+      plant: ``"brax"`` (the experiment's), ``"native"`` (RK4) or ``"mjx"`` (MuJoCo's MJX, the
+        same step as brax).
       dt_control: control and learning period (s), `DT_CONTROL`.
       dt_plant: plant step (s), 5e-4.
       qdd_source: ``"plant"`` or ``"diff"`` (module docstring).
@@ -142,8 +147,7 @@ def sample_input(sample: str, q, qd, qdd_obs, qdd_d) -> jax.Array:
 
 def make_plant(robot: Robot, cfg: LoopConfig):
     """The plant of ``cfg.plant`` for the (concrete) true robot."""
-    maker = brax_plant if cfg.plant == "brax" else native_plant
-    return maker(robot, cfg.dt_plant)
+    return _MAKERS[cfg.plant](robot, cfg.dt_plant)
 
 
 class ClosedLoop(NamedTuple):
@@ -190,7 +194,7 @@ def make_closed_loop(robot: Robot, cfg: LoopConfig) -> ClosedLoop:
                 u_ff = pred.mean
             u = u_ff + pd(params.gains, q_d, qd_d, q, qd)
             ps1 = plant.step(ps, u)
-            if cfg.plant == "brax":
+            if cfg.plant in QDD_PLANTS:
                 qdd_start = ps1.qdd  # forward dynamics at (q, qd, u), the first substep
             elif cfg.qdd_source == "plant":
                 qdd_start = forward_dynamics(robot, q, qd, u)

@@ -55,3 +55,19 @@ def test_ct_perturbed_model_error_regression(slow):
     np.testing.assert_allclose(rms, CT_SLOW_BRAX, rtol=0.1, atol=0.05)
     assert rms.mean() == pytest.approx(np.mean(CT_SLOW_BRAX), rel=0.05)
     assert np.all(np.isfinite(np.asarray(log.u)))
+
+
+def test_ct_on_the_mjx_plant_tracks_as_on_brax(slow):
+    """One 864-step chunk of CT on the mjx plant and on the brax plant: the same Euler step, so
+    the same loop, up to brax's Newton-Schulz M^-1 (about 5e-9 of qdd, tests/dynamics/test_plant.py).
+    The PD loop is stable, so that difference stays small: measured 1.0e-9 deg of RMS, 1.6e-10 rad
+    of q and 4.6e-8 rad/s² of the learning sample's q̈ (``state.qdd``, the same accelerometer on
+    both plants); asserted 1e-6 deg (1e-6 of the ~1 deg RMS) and 1e-5 rad/s²."""
+    robot, traj = slow
+    pytest.importorskip("mujoco.mjx")
+    model = dynamics.perturb(robot, scale=1.1)
+    rms_mjx, log_mjx = _ct(robot, model, traj, "mjx", n=864)
+    rms_brax, log_brax = _ct(robot, model, traj, "brax", n=864)
+    np.testing.assert_allclose(rms_mjx, rms_brax, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(log_mjx.qdd, log_brax.qdd, rtol=0, atol=1e-5)
+    assert 0.1 < rms_mjx.mean() < 5.0  # it tracks (about 1 deg, CT_SLOW_BRAX's order)
