@@ -57,6 +57,11 @@ class LWPRConfig:
         with w > 0.001 beyond it are updated in blocks of this many rows, as many as the
         sample needs (a loop whose trip count follows the data; inside ``vmap`` it runs the
         batch's largest count and selects the store at every trip, so set 0 there).
+      live_prefix: the passes over all slots (the distances of `store.store_distances`, the
+        prediction's sums of `predict.slot_sums`) read only the leading slots of each output
+        that hold every live RF, rounded up to a size of `store.prefix_sizes`, so that their
+        cost follows the live RFs, not the allocation (a ``lax.switch`` on that size; inside
+        ``vmap`` every branch of it runs, so set False there; the result is the same).
 
     ``capacity``, ``max_reg`` and ``active_size`` are always the allocated shapes and the
     three ``*_limit`` fields always the ceilings they may grow to (the names `jlwpr.init`
@@ -83,6 +88,7 @@ class LWPRConfig:
     active_limit: int | None = None
     search_size: int = 0
     active_block: int = 8
+    live_prefix: bool = True
 
     @property
     def lin_size(self) -> int:
@@ -140,7 +146,7 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
     if unknown:
         raise ValueError(f"unknown LWPR option(s): {sorted(unknown)}")
 
-    for name in ("diag_only", "meta", "update_D", "linear_cache"):
+    for name in ("diag_only", "meta", "update_D", "linear_cache", "live_prefix"):
         if name in fields and not isinstance(fields[name], bool | np.bool_):
             raise ValueError(f"{name} must be True or False, got {fields[name]!r}")
     c = LWPRConfig(n_in=check_size("n_in", n_in, 1), n_out=check_size("n_out", n_out, 1), **fields)
@@ -175,6 +181,7 @@ def make_config(n_in: int, n_out: int = 1, **fields: Any) -> LWPRConfig:
         meta=bool(c.meta),
         update_D=bool(c.update_D),
         linear_cache=bool(c.linear_cache),
+        live_prefix=bool(c.live_prefix),
     )
     for name, size, lim in (("capacity", c.capacity, c.capacity_limit),
                             ("max_reg", c.max_reg, c.reg_limit),

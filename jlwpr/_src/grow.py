@@ -51,6 +51,7 @@ def resize(
     active_size: int | None = None,
     search_size: int | None = None,
     active_block: int | None = None,
+    live_prefix: bool | None = None,
 ) -> LWPRState:
     """The same model with larger arrays (any leading batch axes; no computation changes).
 
@@ -60,7 +61,8 @@ def resize(
     same, only the cost differs). Switch it off for a ``vmap`` ped run: there both branches of
     its choice between the candidates and all slots run at every step. ``active_block`` sets
     the rows per block of the update's active set (`LWPRConfig`; 0: one vectorised update of
-    the whole set, for ``vmap``; the result is the same).
+    the whole set, for ``vmap``; the result is the same). ``live_prefix`` switches the passes
+    over the live prefix of the slots (`LWPRConfig`; False for ``vmap``; the same result).
 
     Raises:
       ValueError: if a size shrinks or exceeds its limit.
@@ -80,6 +82,10 @@ def resize(
         new["search_size"] = max(cfg.search_size, new["active_size"])
     if active_block is not None:
         new["active_block"] = check_active_block(active_block)
+    if live_prefix is not None:
+        if not isinstance(live_prefix, bool):
+            raise ValueError(f"live_prefix must be True or False, got {live_prefix!r}")
+        new["live_prefix"] = live_prefix
     ncfg = dataclasses.replace(cfg, **new)
     store = state.store
     if ncfg.max_reg != cfg.max_reg:

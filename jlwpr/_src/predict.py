@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -14,7 +15,7 @@ from .checks import check_cutoff, check_input_array
 from .config import LWPRConfig
 from .rf import RFState, project, used_directions
 from .state import LWPRState
-from .store import RFStore, fields, layout, store_distances, take_rows
+from .store import RFStore, fields, layout, on_live, store_distances, take_rows
 
 
 def rf_predict(
@@ -121,15 +122,23 @@ def slot_sums(
     the sums run over the trustworthy slots with w_k > cutoff, with each slot's cached linear
     model ŷ_k = a_k + b_kᵀ(x̂ − c_k) (``rf.lin``). The three are one variadic reduction, so that
     every read of the store happens in it: a caller that then writes the store in place (an RF
-    created at x̂) needs no copy of the old one. With ``slots`` ((n_out, C) slot indices, -1:
-    none; the search's candidates) only those slots are read.
+    created at x̂) needs no copy of the old one. The pass reads the live prefix (`on_live`);
+    with ``slots`` ((n_out, C) slot indices, -1: none; the search's candidates) only those.
     """
+    if slots is None:
+        return on_live(cfg, store, lambda c, s: _sums(c, s, x, cutoff, None))
+    rows = (jnp.maximum(slots, 0) + (jnp.arange(cfg.n_out, dtype=jnp.int32)
+                                     * cfg.capacity)[:, None])
+    store = jax.tree_util.tree_map(lambda a: a[rows.reshape(-1)], store)  # fillers repeat
+    return _sums(dataclasses.replace(cfg, capacity=slots.shape[1]), store, x, cutoff, slots)
+
+
+def _sums(cfg: LWPRConfig, store: RFStore, x: jax.Array, cutoff: jax.Array,
+          slots: jax.Array | None) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`slot_sums` over every row of ``store`` ((n_out·K, ·), K = ``cfg.capacity``); rows
+    whose ``slots`` entry is -1 are none."""
     O, K, N = cfg.n_out, cfg.capacity, cfg.n_in
     F = fields(cfg)
-    if slots is not None:
-        K = slots.shape[1]
-        rows = (jnp.maximum(slots, 0) + (jnp.arange(O, dtype=jnp.int32) * cfg.capacity)[:, None])
-        store = jax.tree_util.tree_map(lambda a: a[rows.reshape(-1)], store)  # fillers repeat
     active = store.i[:, F.active.offset] != 0
     if slots is not None:
         active = active & (slots.reshape(-1) >= 0)
@@ -242,9 +251,19 @@ BLOCK = 256  #: queries per compiled call of a batched `predict`.
 @functools.partial(jax.jit, static_argnames=("conf", "dense"))
 def _predict_batch(state: LWPRState, x: jax.Array, cutoff: Any, dense: bool, conf: bool):
     """(yp, conf, w_max) of the (B, n_in) queries ``x``, one after the other (``lax.map``:
-    memory O(capacity) whatever B; with ``conf`` each query keeps its active-set branch)."""
-    fn = functools.partial(predict_one, state, cutoff=cutoff, dense=dense, conf=conf)
-    return jax.lax.map(fn, x) if x.ndim == 2 else fn(x)
+    memory O(capacity) whatever B; with ``conf`` each query keeps its active-set branch).
+
+    The queries share the live prefix (`on_live`), chosen once outside the map (a switch
+    inside it fails to compile on XLA's CPU backend at some sizes)."""
+    if x.ndim == 1:
+        return predict_one(state, x, cutoff, dense, conf)
+
+    def on(cfg: LWPRConfig, store: RFStore):
+        s = state._replace(config=dataclasses.replace(cfg, live_prefix=False), store=store)
+        return jax.lax.map(functools.partial(predict_one, s, cutoff=cutoff, dense=dense,
+                                             conf=conf), x)
+
+    return on_live(state.config, state.store, on)
 
 
 class Prediction(NamedTuple):

@@ -142,7 +142,8 @@ def init(
         hyperparameter keywords.
       dtype: float dtype of the state (default JAX's default float; float64 needs x64).
       **options: the switches of :class:`LWPRConfig` (``diag_only``, ``meta``, ``update_D``,
-        ``kernel``, ``prune``, ``metric_optimizer``, ``linear_cache``, ``active_block``) and
+        ``kernel``, ``prune``, ``metric_optimizer``, ``linear_cache``, ``active_block``,
+        ``live_prefix``) and
         the hyperparameters of :func:`make_params` by their reference names (``init_D``,
         ``w_gen``, ...).
 

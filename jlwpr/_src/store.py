@@ -119,17 +119,67 @@ def empty_store(cfg: LWPRConfig, params: LWPRParams, dtype: Any) -> RFStore:
     )
 
 
+PREFIX_MIN = 256  #: the smallest prefix of slots a pass reads (`prefix_sizes`).
+
+
+def prefix_sizes(capacity: int) -> tuple[int, ...]:
+    """The slot counts per output a pass over the live prefix may read (`on_live`):
+    256 · 2ʲ below the capacity, then the capacity (so at most twice the live extent)."""
+    sizes, p = [], PREFIX_MIN
+    while p < capacity:
+        sizes.append(p)
+        p *= 2
+    return (*sizes, capacity)
+
+
+def live_end(cfg: LWPRConfig, store: Any) -> jax.Array:
+    """The number of leading slots per output that holds every live RF (the largest over the
+    outputs; 0 if none is live), a () int32."""
+    K = cfg.capacity
+    active = store.i[:, fields(cfg).active.offset].reshape(cfg.n_out, K) != 0
+    return jnp.max(jnp.where(active, jnp.arange(1, K + 1, dtype=jnp.int32), 0))
+
+
+def leading(cfg: LWPRConfig, store: Any, size: int) -> tuple[LWPRConfig, Any]:
+    """The first ``size`` slots of every output: the config and store of a model whose capacity
+    is ``size`` (the rows stay output-major)."""
+    O, K = cfg.n_out, cfg.capacity
+    rows = jax.tree_util.tree_map(
+        lambda a: a.reshape(O, K, a.shape[-1])[:, :size].reshape(O * size, a.shape[-1]), store)
+    return dataclasses.replace(cfg, capacity=size), rows
+
+
+def on_live(cfg: LWPRConfig, store: Any, fn: Any) -> Any:
+    """``fn(cfg', store')`` on the leading slots that hold every live RF (`live_end`), rounded
+    up to a size of `prefix_sizes`: one ``lax.switch`` branch per size, so a pass costs what the
+    live RFs need, not the allocation (``cfg.live_prefix``; else on all slots). ``fn``'s
+    result must not depend on the slot count (pad per-slot results to the capacity)."""
+    sizes = prefix_sizes(cfg.capacity) if cfg.live_prefix else (cfg.capacity,)
+    if len(sizes) == 1:
+        return fn(cfg, store)
+    j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), live_end(cfg, store))
+    branches = [functools.partial(lambda size, s: fn(*leading(cfg, s, size)), size)
+                for size in sizes]
+    return jax.lax.switch(j, branches, store)
+
+
 def store_distances(cfg: LWPRConfig, store: Any, x: jax.Array) -> jax.Array:
     """Distances q of all slots at the normalised input x̂, (n_out, K_max); +inf where empty.
 
-    One pass over the centre and metric blocks of the packed store (`kernels.distances`).
+    One pass over the centre and metric blocks of the packed store (`kernels.distances`), over
+    the live prefix (`on_live`); the slots beyond it are empty.
     """
-    O, K = cfg.n_out, cfg.capacity
-    active = store.i[:, fields(cfg).active.offset].reshape(O, K) != 0
-    D = store.D.reshape((O, K) + cfg.metric_shape)
-    return jax.vmap(lambda c, D, a: kernels.distances(c, D, a, x, cfg.diag_only))(
-        store.c.reshape(O, K, cfg.n_in), D, active
-    )
+    K = cfg.capacity
+
+    def pass_(cfg: LWPRConfig, store: Any) -> jax.Array:
+        O, P = cfg.n_out, cfg.capacity
+        active = store.i[:, fields(cfg).active.offset].reshape(O, P) != 0
+        D = store.D.reshape((O, P) + cfg.metric_shape)
+        q = jax.vmap(lambda c, D, a: kernels.distances(c, D, a, x, cfg.diag_only))(
+            store.c.reshape(O, P, cfg.n_in), D, active)
+        return jnp.pad(q, ((0, 0), (0, K - P)), constant_values=jnp.inf)
+
+    return on_live(cfg, store, pass_)
 
 
 def take_rows(store: Any, idx: jax.Array) -> Any:

@@ -308,8 +308,9 @@ def fit(
     jlwpr.init(n_in, n_out, params=p))(P)`` over stacked hyperparameters) fits eagerly too:
     one compiled, vmapped chunk for the batch, whose sizes grow together, so each model is
     the one its own `fit` gives (a hyperparameter sweep). Its active sets are then updated as
-    one vectorised block and the search for them is off (under ``vmap`` both would cost every
-    model the batch's largest work; results do not change).
+    one vectorised block, the search for them is off and the passes read every slot
+    (``live_prefix`` off): under ``vmap`` each would cost every model the batch's largest
+    work or every branch (results do not change).
 
     Inside ``jit`` or ``vmap`` sizes cannot change, so a traced `fit` runs at the model's
     ceilings: it resizes the model to them (`grow.at_limits`) and runs one scan, which gives
@@ -343,9 +344,10 @@ def fit(
     if batch > 1:
         raise ValueError(f"fit takes one model or a batch with one leading axis; this state's "
                          f"counters have {batch} batch axes")
-    state = grow.resize(state, active_block=0, search_size=0)
+    prefix = state.config.live_prefix
+    state = grow.resize(state, active_block=0, search_size=0, live_prefix=False)
     state, Yp = grow.fit_chunked(_fit_batch_chunk, state, X, Y, chunk)
-    return grow.resize(state, active_block=block), jnp.moveaxis(Yp, 1, 0)
+    return grow.resize(state, active_block=block, live_prefix=prefix), jnp.moveaxis(Yp, 1, 0)
 
 
 

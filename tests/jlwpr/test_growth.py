@@ -351,3 +351,48 @@ def test_active_set_in_blocks_equals_one_vectorised_update(block):
                                  norm_in=X.std(0), norm_out=Y.std(0), active_limit=block),
                       X, Y, chunk=500)[0]
     assert int(small.n_saturated.sum()) > 0
+
+
+@pytest.mark.parametrize("case", ["lwpr", "prior"])
+def test_passes_over_the_live_prefix_equal_passes_over_all_slots(case):
+    """The passes over all slots read only the leading slots that hold every live RF
+    (``live_prefix``, a switch over `store.prefix_sizes`): the model, its a-posteriori outputs
+    and its predictions (one query and a batch, with and without confidence bounds) equal those
+    of the passes over the whole allocation, while the live RFs fill a middle size of the
+    ladder (float64, 1e-12)."""
+    import dynamics
+    from jlwpr._src.store import live_end, prefix_sizes
+
+    robot = dynamics.puma560()
+    X, Y = dynamics.sum_of_sines_stream(robot, 3000, seed=3)
+    Y = Y[:, :2]
+    hyper = dict(init_D=25.0, w_gen=0.2, init_alpha=50.0, norm_in=X.std(0), norm_out=Y.std(0),
+                 linear_cache=True, capacity=2048, capacity_limit=2048)
+    if case == "lwpr":
+        s0, fit = jlwpr.init(18, 2, **hyper), jlwpr.fit
+    else:
+        prior = dynamics.make_prior(dynamics.perturb(robot, scale=1.1), "full")
+        learner = jlwpr.with_prior(jlwpr.lwpr(18, 2, kappa=10.0, **hyper),
+                                   lambda x: prior(x)[:2])
+        s0, fit = learner.init(), learner.fit
+    s0 = jlwpr.growth.resize(s0, search_size=0)  # every update's distances over the slots
+    assert s0.config.live_prefix and prefix_sizes(2048) == (256, 512, 1024, 2048)
+    a, ya = fit(s0, X, Y, chunk=500)
+    b, yb = fit(jlwpr.growth.resize(s0, live_prefix=False), X, Y, chunk=500)
+    assert 512 < int(live_end(a.config, a.store)) <= 1024  # the branches below 2048 ran
+    np.testing.assert_array_equal(jlwpr.num_rfs(a), jlwpr.num_rfs(b))
+    np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), rtol=1e-12, atol=1e-12)
+    _assert_states_equal(a, b)
+    queries = X[::50] + 0.2 * X.std(0)
+    for conf in (False, True):
+        pa, pb = (jlwpr.predict(s, queries, conf=conf) for s in (a, b))
+        for la, lb in zip(pa, pb, strict=True):
+            if la is not None:
+                np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-12, atol=1e-12)
+    if case == "prior":  # the creating prediction of the closed loop
+        for x in queries[:10]:
+            a, pa = learner.predict(a, x)
+            b, pb = learner.predict(b, x)
+            np.testing.assert_allclose(np.asarray(pa.mean), np.asarray(pb.mean), rtol=1e-12,
+                                       atol=1e-12)
+        _assert_states_equal(a, b)
