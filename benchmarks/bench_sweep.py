@@ -9,7 +9,7 @@ Usage::
 Each size C runs C configurations (w_gen and init_alpha varied; the LWPR full-prior controller
 on ``--cycles`` fast asterisk cycles, 2.16 s each, from empty learners) as one batch of
 `sweeps.sweep.run_batch`, sharded over all devices, exactly as a sweep runs it: the learners
-start at ``LOOP_CAPACITY`` slots per output and grow together between pieces. ``--at-ceiling``
+start at ``BATCH_CAPACITY`` slots per output and grow together between pieces. ``--at-ceiling``
 adds the same batch with learners allocated at their ceiling (``settings.capacity``), the cost
 of a sweep that does not grow. Compile time (AOT, every store size the batch visits) is measured
 apart; the run is timed on the second call, which starts every piece at the size the first
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     stream = sw.record_stream(exp, task) if task.kind == "stream" else None
     base = sw.default_config(exp.settings)
     mesh = sw.config_mesh()
-    starts = {"grown": settings.LOOP_CAPACITY}
+    starts = {"grown": settings.BATCH_CAPACITY}
     if args.at_ceiling:
         starts["ceiling"] = exp.settings.capacity
     results = []
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
                 zip(np.linspace(0.05, 0.3, size), np.geomspace(1.0, 100.0, size), strict=True)]
         h = sw.pack(exp, cfgs)
         for variant, start in starts.items():
-            settings.LOOP_CAPACITY = start
+            settings.BATCH_CAPACITY = start
             b = sw.batched(sw.make_program(exp, task, "full", stream), mesh)
             run = timed(lambda h, b=b: sw.run_batch(b, task, h), h, repeat=1)
             out, wall = run.result, run.steady_s

@@ -20,7 +20,8 @@ follow, and an RF that straddles a velocity reversal predicts the wrong friction
 them the paper's learner beats CT on the slow asterisk (0.74 against 1.05 deg after 21.6 s).
 They make many RFs (about 2,300 per output on the quick protocol), so the capacity is a
 ceiling (16,384 per output; the no-prior learner held 9,730 on the full protocol) that a closed
-loop, alone or in a sweep's batch, grows to as it needs (from `LOOP_CAPACITY`).
+loop, alone or in a sweep's batch, grows to as it needs (from `LOOP_CAPACITY`, a batch from
+`BATCH_CAPACITY`).
 """
 
 from __future__ import annotations
@@ -323,20 +324,26 @@ def lwpr_params(settings: Settings, norm_in, norm_out, n: int = 6) -> jlwpr.LWPR
     )
 
 
-#: RF slots per output a closed loop's learner starts with. Each size compiles the loop anew
-#: (about a minute on 2 CPU cores), and the paper's learner holds about 600 RFs per output
-#: after its first slow cycle, past 75 % of 512 slots, so starting at 512 cost one compilation
-#: more in every protocol (docs/speed_compile.md, "The closed loop").
-LOOP_CAPACITY = 1024
+#: RF slots per output a closed loop's learner starts with. Its passes over the slots read
+#: only the live prefix (`jlwpr.LWPRConfig.live_prefix`), so a slot it does not use costs
+#: memory (2.6 kB per output in float64), not time, while each size compiles the loop anew
+#: (about a minute on 2 CPU cores): 4,096 holds the paper's priors through the full protocol
+#: in one size (the full prior held 2,550 RFs per output, the gravity prior 3,500).
+LOOP_CAPACITY = 4096
+
+#: RF slots per output a sweep's learners start with (`sweeps.sweep`): a vmapped batch reads
+#: every slot it allocates (its passes cannot skip per model), so it starts small and grows.
+BATCH_CAPACITY = 1024
 
 
 def init_lwpr(
-    settings: Settings, norm_in=None, norm_out=None, n: int = 6, *, params=None
+    settings: Settings, norm_in=None, norm_out=None, n: int = 6, *, params=None,
+    start: int | None = None,
 ) -> jlwpr.LWPRState:
     """An empty LWPR model for (q, qd, qdd) -> tau whose limits are the settings' sizes.
 
-    It is allocated at the settings' active set and PLS depth and at most ``LOOP_CAPACITY``
-    slots per output; `sweeps.protocol.run_stage` (and a sweep, `sweeps.sweep.run_batch`)
+    It is allocated at the settings' active set and PLS depth and at most ``start`` slots per
+    output (default `LOOP_CAPACITY`; a sweep's batch `BATCH_CAPACITY`); `sweeps.protocol.run_stage` (and a sweep, `sweeps.sweep.run_batch`)
     grows the capacity between chunks up to ``settings.capacity``. A run that cannot grow (one
     traced program) allocates the limits first (`jlwpr.growth.at_limits`). The active-set search is
     off: at the stops of the slow asterisk the RFs of many strokes meet, most of the index's
@@ -360,5 +367,6 @@ def init_lwpr(
         params=params,
     )
     c = jlwpr.growth.at_limits(lw).config
-    return jlwpr.growth.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, LOOP_CAPACITY)),
+    start = LOOP_CAPACITY if start is None else start
+    return jlwpr.growth.resize(lw, capacity=max(lw.config.capacity, min(c.capacity, start)),
                         max_reg=c.max_reg, active_size=c.active_size, search_size=0)

@@ -24,6 +24,7 @@ import numpy as np
 
 import jlwpr
 from dynamics.priors import make_prior
+from sweeps import settings as settings_lib
 from sweeps.closed_loop import (
     LoopConfig,
     LoopParams,
@@ -173,9 +174,11 @@ def _cut(T: dict[str, int]) -> int:
 
 
 def _batched_learner(settings, h: jlwpr.LWPRParams) -> jlwpr.LWPRState:
-    """The closed loop's learner (`init_lwpr`) with its whole active set updated at once: a
-    loop over its blocks would select the batch's store at every trip under ``vmap``."""
-    return jlwpr.growth.resize(init_lwpr(settings, params=h), active_block=0)
+    """The closed loop's learner (`init_lwpr`) with its whole active set updated at once and its
+    passes over all slots: under ``vmap`` a loop over its blocks would select the batch's store
+    at every trip, and every branch of the live prefix's switch would run."""
+    return jlwpr.growth.resize(init_lwpr(settings, params=h, start=settings_lib.BATCH_CAPACITY),
+                               active_block=0, live_prefix=False)
 
 
 def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None = None,
@@ -184,7 +187,7 @@ def make_program(exp: Experiment, task: Task, prior: str, stream: Stream | None 
     kappa among them) for the controller of a prior kind and a mode (the configuration's static
     axes), learning from samples of the base settings' reading (``exp.settings.sample``, a
     base setting of the sweep, in its digest). Its learner starts as the closed loop's (`sweeps.settings.init_lwpr`: at most
-    ``LOOP_CAPACITY`` slots per output, the search off, the active set in one block) and grows
+    ``BATCH_CAPACITY`` slots per output, the search off, the active set in one block) and grows
     to ``settings.capacity``.
 
     Errors per cycle: the RMS joint error (deg) for ``loop``, sqrt(sum / T); the a-priori nMSE

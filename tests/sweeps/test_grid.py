@@ -123,7 +123,7 @@ def test_a_sweep_grows_its_learners_together_with_the_results_of_their_ceilings(
     """Learners that start at 64 slots per output and grow to hold an RF per sample (the absurd
     init_D; all configurations of a batch together) give the rows of learners allocated at
     their ceiling, 512, from the start."""
-    monkeypatch.setattr(sweep_settings, "LOOP_CAPACITY", 64)
+    monkeypatch.setattr(sweep_settings, "BATCH_CAPACITY", 64)
     exp = experiment(Settings(capacity=512, active_size=4))
     cfgs = [CFGS[0], CFGS[2]]
     res, n_traces = _sweep(exp, STREAM, cfgs, str(tmp_path), chunk=2, include_default=False)
@@ -208,7 +208,7 @@ GROW_TWO = (
     "import jax\n"
     "jax.distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))\n"
     "from sweeps import settings, sweep as sw\n"
-    "settings.LOOP_CAPACITY = 64\n"
+    "settings.BATCH_CAPACITY = 64\n"
     "from sweeps.experiment import experiment\n"
     "from tests.sweeps.test_grid import STREAM, CFGS\n"
     "exp = experiment(settings.Settings(capacity=512, active_size=4))\n"
@@ -222,7 +222,7 @@ GROW_TWO = (
 def test_two_processes_grow_their_learners_to_the_rows_of_one(tmp_path, monkeypatch):
     """A batch split over two processes (one device each) whose learners grow from 64 slots:
     the growth's counters are gathered from both, and the rows equal one process's."""
-    monkeypatch.setattr(sweep_settings, "LOOP_CAPACITY", 64)
+    monkeypatch.setattr(sweep_settings, "BATCH_CAPACITY", 64)
     exp = experiment(Settings(capacity=512, active_size=4))
     res, n_traces = _sweep(exp, STREAM, [CFGS[0], CFGS[2]], str(tmp_path / "one"), chunk=2,
                            include_default=False)
