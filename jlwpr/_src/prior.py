@@ -87,31 +87,28 @@ def _create(state, x, xn, qmin, prior, jacobian, allow):
     w_max = jnp.where(ok, kernels.kernel(jnp.where(ok, qmin, 0.0), cfg.kernel)[0], 0.0)
     do = (w_max <= p.w_gen) & allow
 
-    def create(store, search):
+    def taylor(x):
         value = _prior_value(prior, x, cfg.n_out)
-        jac = JACOBIANS[jacobian](lambda z: _prior_value(prior, z, cfg.n_out))(x)
-        b = value / p.norm_out
-        g = jac * p.norm_in[None, :] / p.norm_out[:, None]
-        rfs = jax.vmap(
-            lambda bb, gg: make_rf(cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg)
-        )(b, g)
-        store, written, refused = create_prune.write_new(cfg, store, active, rfs, do)
-        if cfg.uses_search:
-            search = search_lib.note_rows(cfg, search, slot + jnp.arange(cfg.n_out) * cfg.capacity,
-                                          written, rfs.c, rfs.D)
-        return store, search, written, refused, b
+        return value, JACOBIANS[jacobian](lambda z: _prior_value(prior, z, cfg.n_out))(x)
 
-    def none(store, search):
-        no = jnp.zeros(cfg.n_out, bool)
-        return store, search, no, no, jnp.zeros(cfg.n_out, xn.dtype)
+    def skip(x):
+        return jnp.zeros(cfg.n_out, x.dtype), jnp.zeros((cfg.n_out, cfg.n_in), x.dtype)
 
-    # the Taylor models and the writes only at a step that creates (most steps do not)
+    value, jac = jax.lax.cond(jnp.any(do), taylor, skip, x)
+    b = value / p.norm_out
+    g = jac * p.norm_in[None, :] / p.norm_out[:, None]
+    rfs = jax.vmap(
+        lambda bb, gg: make_rf(
+            cfg, p, xn, p.init_M, p.init_D, p.init_alpha, bb, 1, slope=gg
+        )
+    )(b, g)
     active = state.rfs.active
+    store, written, refused = create_prune.write_new(cfg, state.store, active, rfs, do)
     slot, _ = active_lib.first_free(active)
-    store, search, written, refused, b = jax.lax.cond(jnp.any(do), create, none, state.store,
-                                                      state.search)
-    state = state._replace(store=store, search=search,
-                           n_refused=state.n_refused + refused.astype(jnp.int32))
+    state = state._replace(store=store, n_refused=state.n_refused + refused.astype(jnp.int32),
+                           search=search_lib.note_rows(
+                               cfg, state.search, slot + jnp.arange(cfg.n_out) * cfg.capacity,
+                               written, rfs.c, rfs.D) if cfg.uses_search else state.search)
     state = create_prune.count_rejected(state, do, written, refused)
     return state, slot, written, b
 
