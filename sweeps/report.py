@@ -298,7 +298,8 @@ def shape(tables: dict) -> dict[str, dict[str, Any]]:
       which both had it. ``holds`` is None when one of our numbers is non-finite (a diverged
       controller); claims whose controllers are not in the tables are left out. ``verdict``
       is ``holds``, ``fails``, ``better`` (it fails because ours is better than the paper: a
-      claim that the paper's method is worse than CT somewhere, where ours is not) or ``n/a``
+      claim that the paper's method is worse than CT somewhere, where ours is not, or a fast
+      level at the paper's or below that is far from a slow level better still) or ``n/a``
       (`VERDICTS`, counted by `shape_counts`).
     """
     t1, t2, full, grav = "table1", "table2", "lwpr-full", "lwpr-gravity"
@@ -361,7 +362,9 @@ def shape(tables: dict) -> dict[str, dict[str, Any]]:
            "ratio": None if None in (f_fast, f_slow) else f_fast / f_slow},
           {"fast": paper(t1, "fast", True), "slow": paper(t1, "slow", True),
            "ratio": paper(t1, "fast", True) / paper(t1, "slow", True)},
-          lambda d: d["ratio"] <= CLOSE_RATIO)
+          lambda d: d["ratio"] <= CLOSE_RATIO,
+          # the fast level is the paper's or better: the slow level, better still, broke it
+          better=lambda d: d["fast"] <= paper(t1, "fast", True))
     g0, f0 = _ours(tables, t2, grav, "fast", False), _ours(tables, t1, full, "fast", False)
     claim("gravity_much_worse_fast",
           f"on fast the gravity prior is much worse than the full prior (first fast cycle, "

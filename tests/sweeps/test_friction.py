@@ -269,6 +269,20 @@ def test_shape_ct_claims_hold_on_the_printed_row_fail_or_are_better():
     assert sh["gravity_beats_ct_slow"]["verdict"] == "holds"
 
 
+def test_shape_fast_far_from_a_better_slow_level_is_better_not_failed():
+    """After fast training the full prior is "close to its slow level" (ratio <= 1.5): a fast
+    level at the paper's (0.68) or below, far above a slow level much better than the paper's
+    (0.60), fails as BETTER (the desired reading's 0.62 against 0.14); a fast level worse than
+    the paper's FAILS."""
+    v = _paper_values()
+    v["table1"]["lwpr-full"][("slow", "trained")] = 0.14
+    v["table1"]["lwpr-full"][("fast", "trained")] = 0.62
+    c = report.shape(_tables(v))["full_fast_close_to_slow"]
+    assert c["verdict"] == "better" and c["ours"]["ratio"] == pytest.approx(0.62 / 0.14)
+    v["table1"]["lwpr-full"][("fast", "trained")] = 0.70
+    assert report.shape(_tables(v))["full_fast_close_to_slow"]["verdict"] == "fails"
+
+
 def test_shape_fails_where_our_numbers_disagree():
     v = _paper_values()
     v["table1"]["lwpr-full"][("fast", "trained")] = 7.0  # fast does not learn, far from slow
