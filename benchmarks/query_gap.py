@@ -4,11 +4,13 @@ Usage::
 
     python -m benchmarks.query_gap [--prior gravity|full] [--slow 3] [--stage fast]
                                    [--cycles 4] [--friction rtb|eq9] [--kappa 1]
-                                   [--init-D 8:200:2] [--ct] [--out FILE.json]
+                                   [--init-D 8:200:2] [--sample observed|desired] [--ct]
+                                   [--out FILE.json]
 
-The controller queries LWPR at x* = (q, q̇, q̈_d) and trains it on (q, q̇, q̈_obs) -> u
-(docs/experiment.md §5). Where tracking lags, q̈_obs is far from q̈_d, and what is learned
-at the samples need not reach the queries. After ``--slow`` slow cycles of training (the quick
+The controller queries LWPR at x* = (q, q̇, q̈_d) and trains it on (q, q̇, q̈_obs) -> u, or with
+``--sample desired`` on (q, q̇, q̈_d) -> u, at the query itself (docs/experiment.md §5).
+Where tracking lags, q̈_obs is far from q̈_d, and what is learned at observed samples need not
+reach the queries. After ``--slow`` slow cycles of training (the quick
 protocol's Table 2: 3), ``--cycles`` cycles of ``--stage`` are run and logged, and per cycle
 this prints, averaged over joints (RMS / median of |.|, N m, against the true inverse dynamics
 τ(x*) of the plant at the query):
@@ -16,8 +18,10 @@ this prints, averaged over joints (RMS / median of |.|, N m, against the true in
 - ``ff``: the feed-forward the loop applied, û(x*) at prediction time;
 - ``gravity``: G(q) alone, what a learner adds nothing to;
 - ``learned_at_query``: the learner at the cycle's end, at the cycle's queries x*;
-- ``learned_at_sample``: the learner at the cycle's end, at its samples x_obs, against the
-  applied u (exact inverse dynamics of the plant there: ``truth_at_sample``, τ(x_obs) - u, is 0);
+- ``learned_at_sample``: the learner at the cycle's end, at its samples x_s, against the
+  applied u; ``truth_at_sample``, τ(x_s) - u, is 0 for observed samples (x_s = x_obs: the
+  applied torque is the plant's inverse dynamics there) and the feedback torque's share for
+  desired ones (x_s = x*);
 - ``new_at_query``: the share of queries with no RF above w_gen at the cycle's start (each
   creates a prior RF, paper Fig. 1);
 - ``|q̈_d - q̈_obs|``: the median gap, in units of the RFs' initial half-width in q̈ (where
@@ -30,6 +34,7 @@ the baseline for cycles that follow cycles (the tables' CT row is one cycle from
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 
@@ -44,9 +49,9 @@ import numpy as np  # noqa: E402
 import dynamics  # noqa: E402
 import jlwpr  # noqa: E402
 from sweeps import protocol as proto  # noqa: E402
-from sweeps.closed_loop import LoopConfig, Reference, make_closed_loop  # noqa: E402
+from sweeps.closed_loop import LoopConfig, Reference, make_closed_loop, sample_input  # noqa: E402
 from sweeps.experiment import experiment  # noqa: E402
-from sweeps.settings import LWPR_DEFAULTS, Settings, init_lwpr  # noqa: E402
+from sweeps.settings import LWPR_DEFAULTS, SAMPLES, Settings, init_lwpr  # noqa: E402
 
 
 def rms(a) -> float:
@@ -71,6 +76,8 @@ def main(argv=None) -> int:
                     help="pseudo-count of the prior's Taylor model in a new RF")
     ap.add_argument("--init-D", default=None, help="q:qd:qdd blocks of init_D (default: "
                     "the experiment's)")
+    ap.add_argument("--sample", default="observed", choices=SAMPLES,
+                    help="the learning sample's reading (docs/experiment.md §5)")
     ap.add_argument("--ct", action="store_true", help="also CT's tracking over the cycles")
     ap.add_argument("--out", default="query_gap.json")
     args = ap.parse_args(argv)
@@ -78,8 +85,10 @@ def main(argv=None) -> int:
     lwpr = dict(LWPR_DEFAULTS)
     if args.init_D:
         lwpr["init_D"] = tuple(float(v) for v in args.init_D.split(":"))
-    exp = experiment(Settings(friction=args.friction, kappa=args.kappa, lwpr=lwpr))
-    loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=args.prior))
+    exp = experiment(Settings(friction=args.friction, kappa=args.kappa, lwpr=lwpr,
+                              sample=args.sample))
+    loop = make_closed_loop(exp.robot, LoopConfig(controller="lwpr", prior=args.prior,
+                                                  sample=args.sample))
     lw = init_lwpr(exp.settings, exp.norm_in, exp.norm_out)
     state = loop.init(exp.traj["slow"].q[0], jnp.zeros(exp.robot.n), lw)
     params, ref = exp.loop_params(), exp.refs[args.stage]
@@ -105,14 +114,14 @@ def main(argv=None) -> int:
         log = jax.tree.map(lambda *a: jnp.concatenate(a), *logs)
         q, qd, qdd_d = log.q, log.qd, ref.qdd
         x_q = jnp.concatenate([q, qd, qdd_d], axis=1)
-        x_s = jnp.concatenate([q, qd, log.qdd], axis=1)
+        x_s = jax.vmap(functools.partial(sample_input, args.sample))(q, qd, log.qdd, qdd_d)
         t_q = tau(q, qd, qdd_d)
         w0 = np.asarray(jlwpr.predict(start, x_q).w_max)
         gap = np.abs(np.asarray(qdd_d - log.qdd)) / np.asarray(p.norm_in)[None, 2 * q.shape[1]:]
         errors = dict(ff=log.u_ff - t_q, gravity=grav(q) - t_q,
                       learned_at_query=jlwpr.predict(state.lwpr, x_q).mean - t_q,
                       learned_at_sample=jlwpr.predict(state.lwpr, x_s).mean - log.u,
-                      truth_at_sample=tau(q, qd, log.qdd) - log.u)
+                      truth_at_sample=tau(*jnp.split(x_s, 3, axis=1)) - log.u)
         row = dict(
             cycle=c + 1,
             rms_deg=float(np.mean(proto.rms_deg(np.asarray(q), np.asarray(ref.q)))),
@@ -137,7 +146,8 @@ def main(argv=None) -> int:
         print(f"CT, {args.cycles} {args.stage} cycles in a row from rest: "
               + ", ".join(f"{v:.3f}" for v in ct) + " deg")
     with open(args.out, "w") as f:
-        json.dump(dict(prior=args.prior, friction=args.friction, kappa=args.kappa, slow=args.slow,
+        json.dump(dict(prior=args.prior, friction=args.friction, sample=args.sample,
+                       kappa=args.kappa, slow=args.slow,
                        stage=args.stage, settings=exp.settings.to_dict(), rows=rows,
                        ct_rms_deg=ct), f, indent=1)
     print(f"written {args.out}")
